@@ -1,0 +1,986 @@
+"""Case files: TOML text -> validated, frozen dataclasses.
+
+One declarative table, `SCHEMA`, lists every key (section, name, type, default, allowed
+range, meaning, unit). It drives both the validation in `parse_case` and the generated
+reference `docs/case_schema.md` (`python -m gimp_par.case --doc > docs/case_schema.md`).
+
+Everything is checked here, before anything is allocated. Parsing is pure and
+deterministic: every MPI rank parses the same text and gets the same `Case` or the same
+`CaseError` (key, offending value, what is allowed). This module does not import MPI.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gimp_par.errors import EXIT_BAD_INPUT, CaseError
+
+# --------------------------------------------------------------------------------------
+# The case: frozen dataclasses
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Walls:
+    """Boundary type of each tank side: "free-slip", "no-slip" or "open"."""
+
+    left: str
+    right: str
+    bottom: str
+    top: str
+
+
+@dataclass(frozen=True, slots=True)
+class Tank:
+    """The rectangular tank `[0, width] x [0, height]` (m)."""
+
+    width: float
+    height: float
+    walls: Walls
+
+
+@dataclass(frozen=True, slots=True)
+class GridSpec:
+    """The background grid: square cells of side `cell_size` (m)."""
+
+    cell_size: float
+
+
+@dataclass(frozen=True, slots=True)
+class ParticleSpec:
+    """Particle lattice spacing (m) and `per_cell` = cell_size / spacing (1..4, each way)."""
+
+    spacing: float
+    per_cell: int
+
+
+@dataclass(frozen=True, slots=True)
+class Block:
+    """A rectangle of fluid `[x0, x1] x [y0, y1]` (m) with initial velocity `(u, v)` (m/s)."""
+
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    u: float = 0.0
+    v: float = 0.0
+
+    def lattice_range(self, spacing: float) -> tuple[int, int, int, int]:
+        """`(k0, k1, m0, m1)`: the lattice centres `((k + 1/2) s, (m + 1/2) s)` in the block.
+
+        `k0 <= k < k1`, `m0 <= m < m1`; a centre counts if it lies inside the block by
+        more than `1e-9 s` (the rule of `particles.seed_blocks`). Empty if k1 <= k0 or m1 <= m0.
+        """
+        s = spacing
+        tol = 1e-9 * s
+        k0 = math.ceil((self.x0 + tol) / s - 0.5)
+        k1 = math.floor((self.x1 - tol) / s - 0.5) + 1
+        m0 = math.ceil((self.y0 + tol) / s - 0.5)
+        m1 = math.floor((self.y1 - tol) / s - 0.5) + 1
+        return k0, k1, m0, m1
+
+    def n_particles(self, spacing: float) -> int:
+        """Number of lattice points (particles) in the block."""
+        k0, k1, m0, m1 = self.lattice_range(spacing)
+        return max(0, k1 - k0) * max(0, m1 - m0)
+
+
+@dataclass(frozen=True, slots=True)
+class Fluid:
+    """Fluid properties: density (kg/m^3), dynamic viscosity (Pa s), initial blocks."""
+
+    density: float
+    viscosity: float
+    blocks: tuple[Block, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Physics:
+    """Body force: gravity `(gx, gy)` (m/s^2)."""
+
+    gravity: tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Method:
+    """Numerical parameters of METHOD.md (FLIP/PIC, MPM/SPH blend, SPH radius, air floor)."""
+
+    alpha: float
+    beta: float
+    sph_radius: float
+    air_density_ratio: float
+    wall_beta_width: float
+
+
+@dataclass(frozen=True, slots=True)
+class TimeSpec:
+    """End time and step control (s): exactly one of `dt` (fixed) and `cfl` is not None."""
+
+    end: float
+    dt: float | None
+    cfl: float | None
+    dt_max: float
+    dt_min: float
+
+    @property
+    def fixed_dt(self) -> bool:
+        """True for a fixed step `dt`, False for CFL control."""
+        return self.dt is not None
+
+
+@dataclass(frozen=True, slots=True)
+class OutputSpec:
+    """Output schedule: snapshot and time-series intervals (simulated s), progress (wall s)."""
+
+    interval: float
+    timeseries_interval: float
+    particles: bool
+    grid: bool
+    progress_interval: float
+
+
+@dataclass(frozen=True, slots=True)
+class Probe:
+    """A named point (m) where the pressure (and whatever output records) is sampled."""
+
+    name: str
+    x: float
+    y: float
+
+
+@dataclass(frozen=True, slots=True)
+class PressureSpec:
+    """PETSc options `(name, value)` for the pressure KSP, without dash and prefix."""
+
+    petsc_options: tuple[tuple[str, str], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Case:
+    """A validated case. `source_text` is the file's text before overrides."""
+
+    name: str
+    description: str
+    tank: Tank
+    grid: GridSpec
+    particles: ParticleSpec
+    fluid: Fluid
+    physics: Physics
+    method: Method
+    time: TimeSpec
+    output: OutputSpec
+    probes: tuple[Probe, ...]
+    pressure: PressureSpec
+    source: str
+    source_text: str
+    overrides: tuple[str, ...]
+
+    @property
+    def nx_cells(self) -> int:
+        """Cells in x: tank.width / grid.cell_size."""
+        return round(self.tank.width / self.grid.cell_size)
+
+    @property
+    def ny_cells(self) -> int:
+        """Cells in y: tank.height / grid.cell_size."""
+        return round(self.tank.height / self.grid.cell_size)
+
+    @property
+    def lattice_shape(self) -> tuple[int, int]:
+        """Particle lattice points in x and y over the whole tank."""
+        k = self.particles.per_cell
+        return self.nx_cells * k, self.ny_cells * k
+
+    @property
+    def n_particles(self) -> int:
+        """Total number of particles seeded in the fluid blocks."""
+        return sum(b.n_particles(self.particles.spacing) for b in self.fluid.blocks)
+
+    @property
+    def has_viscosity(self) -> bool:
+        """True if the viscous term is modelled (viscosity > 0)."""
+        return self.fluid.viscosity > 0.0
+
+    @property
+    def has_gravity(self) -> bool:
+        """True if any gravity component is non-zero."""
+        return any(g != 0.0 for g in self.physics.gravity)
+
+    @property
+    def viscous_dt_limit(self) -> float:
+        """Explicit viscous step limit `0.25 h^2 rho / mu` (s); inf without viscosity."""
+        if not self.has_viscosity:
+            return math.inf
+        return _viscous_limit(self.grid.cell_size, self.fluid.density, self.fluid.viscosity)
+
+
+# --------------------------------------------------------------------------------------
+# Schema machinery
+# --------------------------------------------------------------------------------------
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "<missing>"
+
+
+MISSING = _Missing()
+"""The value shown in a `CaseError` for a required key that is absent."""
+
+REQUIRED = object()
+"""Default marker of a required key."""
+
+
+class _BadType(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class Kind:
+    """A value type: its name in messages and the doc, and a converter (raises `_BadType`)."""
+
+    label: str
+    convert: Callable[[object], object]
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _to_float(v: object) -> float:
+    if not _is_number(v):
+        raise _BadType
+    f = float(v)
+    if not math.isfinite(f):
+        raise _BadType
+    return f
+
+
+def _to_pair(v: object) -> tuple[float, float]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise _BadType
+    return _to_float(v[0]), _to_float(v[1])
+
+
+def _to_str(v: object) -> str:
+    if not isinstance(v, str):
+        raise _BadType
+    return v
+
+
+def _to_bool(v: object) -> bool:
+    if not isinstance(v, bool):
+        raise _BadType
+    return v
+
+
+def _to_option(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float) and math.isfinite(v):
+        return repr(v)
+    raise _BadType
+
+
+FLOAT = Kind("float", _to_float)
+PAIR = Kind("[float, float]", _to_pair)
+STR = Kind("string", _to_str)
+BOOL = Kind("bool", _to_bool)
+OPTION = Kind("string, int, float or bool", _to_option)
+
+
+@dataclass(frozen=True)
+class Check:
+    """An allowed-values rule: `text` completes "must be ...", `ok` tests a value."""
+
+    text: str
+    ok: Callable[[object], bool]
+
+
+def _num(x: float) -> str:
+    s = f"{x:g}"
+    return s.replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def interval(lo: float, hi: float | None = None, lo_open: bool = False,
+             hi_open: bool = False) -> Check:
+    """Numbers in an interval; `hi=None` means no upper bound."""
+    if hi is None:
+        text = f"{'>' if lo_open else '>='} {_num(lo)}"
+    else:
+        text = f"in {'(' if lo_open else '['}{_num(lo)}, {_num(hi)}{')' if hi_open else ']'}"
+
+    def ok(v: object) -> bool:
+        x = float(v)
+        above = x > lo if lo_open else x >= lo
+        below = hi is None or (x < hi if hi_open else x <= hi)
+        return above and below
+
+    return Check(text, ok)
+
+
+POSITIVE = interval(0.0, lo_open=True)
+
+
+def each_abs_le(bound: float) -> Check:
+    """Both components of a pair with |c| <= bound."""
+    return Check(f"each |component| <= {_num(bound)}",
+                 lambda v: all(abs(c) <= bound for c in v))
+
+
+def one_of(*choices: str) -> Check:
+    """One of a fixed set of strings."""
+    return Check("one of " + ", ".join(f'"{c}"' for c in choices), lambda v: v in choices)
+
+
+def matches(pattern: str) -> Check:
+    """A string matching a regular expression as a whole."""
+    rx = re.compile(pattern)
+    return Check(f"a string matching {pattern}", lambda v: rx.fullmatch(v) is not None)
+
+
+INCREASING = Check("[low, high] with low < high", lambda v: v[0] < v[1])
+
+
+@dataclass(frozen=True)
+class Derived:
+    """A default computed from values already resolved (and the source name)."""
+
+    text: str
+    compute: Callable[[dict[str, Any], str], object]
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key of the schema.
+
+    `note` is extra "allowed" text for the rules checked across keys after the key pass.
+    """
+
+    name: str
+    kind: Kind
+    default: object
+    doc: str
+    unit: str = ""
+    check: Check | None = None
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Table:
+    """A TOML table of the schema (`path` "" is the top level).
+
+    `array`: an array of tables (`[[path]]`). `entry`: a free-form table whose keys are
+    user-chosen names matching `name_pattern`, each value described by `entry`.
+    """
+
+    path: str
+    doc: str
+    keys: tuple[Key, ...] = ()
+    required: bool = False
+    array: bool = False
+    entry: Key | None = None
+    name_pattern: str = ""
+
+    @property
+    def parent(self) -> str:
+        return self.path.rpartition(".")[0]
+
+    @property
+    def leaf(self) -> str:
+        return self.path.rpartition(".")[2]
+
+    @property
+    def heading(self) -> str:
+        if not self.path:
+            return "Top level"
+        return f"[[{self.path}]]" if self.array else f"[{self.path}]"
+
+
+WALL_TYPES = ("free-slip", "no-slip", "open")
+NAME_PATTERN = r"[A-Za-z0-9_.-]+"
+IDENT_PATTERN = r"[A-Za-z0-9_]+"
+PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"))
+PETSC_PREFIX = "pressure_"
+
+
+def _default_name(values: dict[str, Any], source: str) -> str:
+    if source.startswith("<"):
+        return "case"
+    return Path(source).stem
+
+
+def _default_timeseries(values: dict[str, Any], source: str) -> float:
+    end = float(values["time.end"])
+    interval_ = float(values["output.interval"])
+    return end / 200 if interval_ == 0.0 else min(interval_, end / 200)
+
+
+def _wall(side: str, default: str) -> Key:
+    return Key(side, STR, default, f"Boundary condition of the {side} side.",
+               check=one_of(*WALL_TYPES))
+
+
+SCHEMA: tuple[Table, ...] = (
+    Table("", "Keys outside any table.", (
+        Key("name", STR, Derived("the file stem", _default_name),
+            "Run name (used for the run directory and in provenance).",
+            check=matches(NAME_PATTERN)),
+        Key("description", STR, "", "Free text, copied into the provenance."),
+    )),
+    Table("tank", "The rectangular tank `[0, width] x [0, height]`; the origin is the "
+          "bottom-left corner.", (
+        Key("width", FLOAT, REQUIRED, "Tank width.", "m", POSITIVE),
+        Key("height", FLOAT, REQUIRED, "Tank height.", "m", POSITIVE),
+    ), required=True),
+    Table("tank.walls", 'Boundary of each side. "free-slip": zero normal velocity; '
+          '"no-slip": zero velocity; "open": open to the atmosphere, pressure 0 there.', (
+        _wall("left", "free-slip"),
+        _wall("right", "free-slip"),
+        _wall("bottom", "free-slip"),
+        _wall("top", "open"),
+    )),
+    Table("grid", "The background (staggered MAC) grid of square cells.", (
+        Key("cell_size", FLOAT, REQUIRED, "Cell side `h`.", "m", POSITIVE,
+            note="tank.width / h and tank.height / h integers (to 1e-9 relative), "
+                 "4 to 20000 cells each way"),
+    ), required=True),
+    Table("particles", "The particle lattice: centres at `((k + 1/2) s, (m + 1/2) s)` "
+          "from the tank origin; each particle's uGIMP domain is the square of side `s`.", (
+        Key("spacing", FLOAT, Derived("grid.cell_size",
+                                      lambda vals, _src: vals["grid.cell_size"]),
+            "Particle spacing `s`.", "m", POSITIVE,
+            note="grid.cell_size / s an integer 1 to 4 (to 1e-9 relative)"),
+    )),
+    Table("fluid", "Fluid properties.", (
+        Key("density", FLOAT, 1000.0, "Density `rho`.", "kg/m^3", POSITIVE),
+        Key("viscosity", FLOAT, 0.0, "Dynamic viscosity `mu`; 0 = not modelled.", "Pa s",
+            interval(0.0)),
+    )),
+    Table("fluid.blocks", "Initial fluid rectangles, at least one. Each holds the lattice "
+          "points that lie inside it (by more than 1e-9 s) and must hold at least one. "
+          "Blocks must lie inside the tank (to 1e-12 * max(1 m, tank size)) and must not "
+          "overlap with positive area. Messages number blocks from 0 (`fluid.blocks[0]`).", (
+        Key("x", PAIR, REQUIRED, "`[x0, x1]`: the block's x range.", "m", INCREASING,
+            note="inside [0, tank.width]"),
+        Key("y", PAIR, REQUIRED, "`[y0, y1]`: the block's y range.", "m", INCREASING,
+            note="inside [0, tank.height]"),
+        Key("velocity", PAIR, (0.0, 0.0), "Initial velocity `[u, v]`.", "m/s",
+            each_abs_le(1000.0)),
+    ), required=True, array=True),
+    Table("physics", "Body force.", (
+        Key("gravity", PAIR, (0.0, -9.8), "Gravity `[gx, gy]`.", "m/s^2",
+            each_abs_le(1000.0)),
+    )),
+    Table("method", "Parameters of the numerical method (METHOD.md sections 3-5).", (
+        Key("alpha", FLOAT, 0.9, "FLIP fraction: `v_MPM = alpha v_FLIP + (1 - alpha) v_PIC`.",
+            check=interval(0.0, 1.0)),
+        Key("beta", FLOAT, 0.1, "MPM weight: `v = beta v_MPM + (1 - beta) v_SPH`.",
+            check=interval(0.0, 1.0)),
+        Key("sph_radius", FLOAT, 2.4, "SPH (quintic spline) influence radius.",
+            "particle spacings", interval(1.5, 4.0)),
+        Key("air_density_ratio", FLOAT, 1e-3, "`rho_min / rho`: the density floor of faces "
+            "that receive no particle mass (the light phase).",
+            check=interval(0.0, 0.1, lo_open=True)),
+        Key("wall_beta_width", FLOAT, 1.5, "Width of the band near prescribed-velocity walls "
+            "over which `beta` ramps up to 1.", "cells", interval(0.0, 5.0)),
+    )),
+    Table("time", "Duration and time step: give exactly one of `dt` (fixed step) and `cfl` "
+          "(adaptive step).", (
+        Key("end", FLOAT, REQUIRED, "Simulated end time.", "s",
+            interval(0.0, 1e6, lo_open=True)),
+        Key("dt", FLOAT, None, "Fixed time step.", "s", POSITIVE,
+            note="<= time.end; with viscosity, <= 0.25 h^2 rho / mu (explicit viscous "
+                 "limit); exactly one of dt and cfl"),
+        Key("cfl", FLOAT, None, "CFL number of the adaptive step.",
+            check=interval(0.0, 4.0, lo_open=True), note="exactly one of dt and cfl"),
+        Key("dt_max", FLOAT, 1e-3, "Largest step in CFL mode.", "s", POSITIVE),
+        Key("dt_min", FLOAT, 1e-9, "Smallest step in CFL mode: the run fails if the step "
+            "would fall below it.", "s", POSITIVE, note="<= time.dt_max in CFL mode"),
+    ), required=True),
+    Table("output", "What is written and how often.", (
+        Key("interval", FLOAT, Derived("time.end / 20",
+                                       lambda vals, _src: vals["time.end"] / 20),
+            "Simulated time between snapshots; 0 = no snapshots.", "s", interval(0.0)),
+        Key("timeseries_interval", FLOAT,
+            Derived("min(interval, time.end / 200); time.end / 200 if interval = 0",
+                    _default_timeseries),
+            "Simulated time between time-series rows.", "s", POSITIVE),
+        Key("particles", BOOL, True, "Write particle snapshots."),
+        Key("grid", BOOL, True, "Write grid snapshots."),
+        Key("progress_interval", FLOAT, 5.0, "Wall-clock time between progress lines "
+            "(rank 0).", "s", POSITIVE),
+    )),
+    Table("probes", "Named sample points, in file order; default none.",
+          entry=Key("<name>", PAIR, REQUIRED, "Probe position `[x, y]`.", "m",
+                    note="inside the tank (to 1e-12 * max(1 m, tank size))"),
+          name_pattern=IDENT_PATTERN),
+    Table("pressure", "The pressure solve (KSP with options prefix `pressure_`)."),
+    Table("pressure.petsc_options",
+          "PETSc options for the pressure KSP, e.g. `ksp_rtol = 1e-10`: names without "
+          "the leading dash and without the `pressure_` prefix; values become strings "
+          "(booleans \"true\"/\"false\"). Default none; the solver's own defaults are "
+          + ", ".join(f"{k}={v}" for k, v in PETSC_DEFAULTS)
+          + " (PETSC_DEFAULTS in gimp_par/case.py). The solver sets them under the "
+          "prefix, so command-line options such as `-pressure_ksp_monitor` also apply.",
+          entry=Key("<name>", OPTION, REQUIRED, "PETSc option value.",
+                    note="the name must not start with pressure_"),
+          name_pattern=IDENT_PATTERN),
+)
+
+_TABLES = {t.path: t for t in SCHEMA}
+
+
+def _children(table: Table) -> list[str]:
+    """Names allowed directly inside a (non-free) table: its keys and its sub-tables."""
+    return [k.name for k in table.keys] + [t.leaf for t in SCHEMA
+                                           if t.path and t.parent == table.path]
+
+
+def _full(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+def _type_name(v: object) -> str:
+    if isinstance(v, list):
+        return f"array of {len(v)}"
+    return {bool: "bool", int: "int", float: "float", str: "string",
+            dict: "table"}.get(type(v), type(v).__name__)
+
+
+def _convert(key: str, kind: Kind, value: object) -> object:
+    try:
+        return kind.convert(value)
+    except _BadType:
+        extra = ""
+        if isinstance(value, float) and not math.isfinite(value):
+            extra = " (finite)"
+        raise CaseError(key, value, f"expected {kind.label}{extra}, "
+                        f"got {_type_name(value)}") from None
+
+
+def _resolve(key: Key, raw: dict, prefix: str, values: dict[str, Any],
+             source: str) -> object:
+    full = _full(prefix, key.name)
+    if key.name in raw:
+        shown = raw[key.name]
+        v = _convert(full, key.kind, shown)
+        how = ""
+    elif key.default is REQUIRED:
+        allowed = f"required ({key.kind.label}"
+        allowed += f", {key.check.text})" if key.check else ")"
+        raise CaseError(full, MISSING, allowed)
+    elif isinstance(key.default, Derived):
+        v = shown = key.default.compute(values, source)
+        how = f" (the default, from {key.default.text})"
+    else:
+        return key.default
+    if v is not None and key.check is not None and not key.check.ok(v):
+        raise CaseError(full, shown, f"must be {key.check.text}{how}")
+    return v
+
+
+def _check_known(raw: dict, allowed: list[str], prefix: str, where: str) -> None:
+    for name, v in raw.items():
+        if name not in allowed:
+            raise CaseError(_full(prefix, name), v,
+                            f"unknown key; allowed {where}: {', '.join(allowed)}")
+
+
+def _lookup(data: dict, path: str) -> object:
+    node: object = data
+    for part in path.split(".") if path else ():
+        if not isinstance(node, dict) or part not in node:
+            return MISSING
+        node = node[part]
+    return node
+
+
+def _validate(data: dict, source: str) -> dict[str, Any]:
+    """The key pass: types, ranges, unknown keys, defaults. Returns values by dotted path."""
+    values: dict[str, Any] = {}
+    for table in SCHEMA:
+        raw = _lookup(data, table.path)
+        where = f"in {table.heading}" if table.path else "at top level"
+        if table.array:
+            if raw is MISSING or raw == []:
+                raise CaseError(table.path, MISSING if raw is MISSING else raw,
+                                f"at least one {table.heading} table is required")
+            if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
+                raise CaseError(table.path, raw, f"expected an array of tables "
+                                f"({table.heading}), got {_type_name(raw)}")
+            items = []
+            for i, elem in enumerate(raw):
+                prefix = f"{table.path}[{i}]"
+                _check_known(elem, _children(table), prefix, where)
+                vals: dict[str, Any] = {}
+                for key in table.keys:
+                    vals[key.name] = _resolve(key, elem, prefix, values, source)
+                items.append(vals)
+            values[table.path] = items
+            continue
+        if raw is MISSING:
+            if table.required:
+                raise CaseError(table.path, MISSING, f"the table {table.heading} is required")
+            raw = {}
+        if not isinstance(raw, dict):
+            raise CaseError(table.path, raw, f"expected a table, got {_type_name(raw)}")
+        if table.entry is not None:
+            entries = []
+            rx = re.compile(table.name_pattern)
+            for name, v in raw.items():
+                full = _full(table.path, name)
+                if rx.fullmatch(name) is None:
+                    raise CaseError(full, name, f"a name {where} must match "
+                                    f"{table.name_pattern}")
+                entries.append((name, _convert(full, table.entry.kind, v)))
+            values[table.path] = entries
+            continue
+        _check_known(raw, _children(table), table.path, where)
+        for key in table.keys:
+            values[_full(table.path, key.name)] = _resolve(key, raw, table.path, values, source)
+    return values
+
+
+# --------------------------------------------------------------------------------------
+# Checks across keys, then the dataclasses
+# --------------------------------------------------------------------------------------
+
+
+def _int_ratio(a: float, b: float) -> int | None:
+    """round(a / b) if a / b is an integer to 1e-9 relative, else None."""
+    r = a / b
+    n = round(r)
+    return n if n >= 1 and abs(r - n) <= 1e-9 * r else None
+
+
+def _viscous_limit(h: float, rho: float, mu: float) -> float:
+    return 0.25 * h * h * rho / mu
+
+
+def _build(values: dict[str, Any], source: str, text: str,
+           overrides: tuple[str, ...]) -> Case:
+    v = values
+    width, height = float(v["tank.width"]), float(v["tank.height"])
+    h = float(v["grid.cell_size"])
+    for side, length in (("width", width), ("height", height)):
+        n = _int_ratio(length, h)
+        if n is None:
+            raise CaseError("grid.cell_size", h, f"tank.{side} / grid.cell_size = "
+                            f"{length / h!r} must be an integer (to 1e-9 relative)")
+        if not 4 <= n <= 20000:
+            raise CaseError("grid.cell_size", h, f"tank.{side} / grid.cell_size = {n} cells; "
+                            "4 to 20000 cells are allowed in each direction")
+
+    s = float(v["particles.spacing"])
+    per_cell = _int_ratio(h, s)
+    if per_cell is None or per_cell > 4:
+        raise CaseError("particles.spacing", s, f"grid.cell_size / particles.spacing = "
+                        f"{h / s!r} must be an integer 1 to 4 (to 1e-9 relative)")
+
+    tol = 1e-12 * max(1.0, width, height)
+    blocks: list[Block] = []
+    for i, b in enumerate(v["fluid.blocks"]):
+        (x0, x1), (y0, y1), (u, w) = b["x"], b["y"], b["velocity"]
+        for axis, lo, hi, size, name in (("x", x0, x1, width, "width"),
+                                         ("y", y0, y1, height, "height")):
+            if lo < -tol or hi > size + tol:
+                raise CaseError(f"fluid.blocks[{i}].{axis}", [lo, hi], "must lie inside the "
+                                f"tank, 0 <= {axis}0 < {axis}1 <= tank.{name} = {size!r}")
+        block = Block(x0, x1, y0, y1, u, w)
+        if block.n_particles(s) == 0:
+            raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
+                            "contains no particle lattice point; particle centres are at "
+                            f"(k + 1/2) * spacing = (k + 1/2) * {s!r} from the tank origin")
+        for j, o in enumerate(blocks):
+            ox = min(x1, o.x1) - max(x0, o.x0)
+            oy = min(y1, o.y1) - max(y0, o.y0)
+            if ox > tol and oy > tol:
+                raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
+                                f"overlaps fluid.blocks[{j}] (x = [{o.x0!r}, {o.x1!r}], "
+                                f"y = [{o.y0!r}, {o.y1!r}]) with positive area")
+        blocks.append(block)
+
+    rho, mu = float(v["fluid.density"]), float(v["fluid.viscosity"])
+    end = float(v["time.end"])
+    dt, cfl = v["time.dt"], v["time.cfl"]
+    dt_max, dt_min = float(v["time.dt_max"]), float(v["time.dt_min"])
+    one = "give exactly one of time.dt and time.cfl"
+    if dt is not None and cfl is not None:
+        raise CaseError("time.cfl", cfl, f"{one} (time.dt = {dt!r} is also given)")
+    if dt is None and cfl is None:
+        raise CaseError("time.dt", MISSING, f"{one} (neither is given)")
+    if dt is not None:
+        if dt > end:
+            raise CaseError("time.dt", dt, f"must be <= time.end = {end!r}")
+        if mu > 0.0 and dt > _viscous_limit(h, rho, mu):
+            limit = _viscous_limit(h, rho, mu)
+            raise CaseError("time.dt", dt, "must be <= the explicit viscous limit "
+                            f"0.25 h^2 rho / mu = {limit!r} s")
+    elif dt_min > dt_max:
+        raise CaseError("time.dt_min", dt_min, f"must be <= time.dt_max = {dt_max!r}")
+
+    probes: list[Probe] = []
+    for name, (px, py) in v["probes"]:
+        if not (-tol <= px <= width + tol and -tol <= py <= height + tol):
+            raise CaseError(f"probes.{name}", [px, py], "must lie inside the tank "
+                            f"[0, {width!r}] x [0, {height!r}]")
+        probes.append(Probe(name, px, py))
+
+    options = tuple(v["pressure.petsc_options"])
+    for name, value in options:
+        if name.startswith(PETSC_PREFIX):
+            raise CaseError(f"pressure.petsc_options.{name}", value, "give the option name "
+                            f"without the {PETSC_PREFIX} prefix (it is added by the solver)")
+
+    return Case(
+        name=str(v["name"]),
+        description=str(v["description"]),
+        tank=Tank(width, height, Walls(*(str(v[f"tank.walls.{side}"])
+                                         for side in ("left", "right", "bottom", "top")))),
+        grid=GridSpec(h),
+        particles=ParticleSpec(s, per_cell),
+        fluid=Fluid(rho, mu, tuple(blocks)),
+        physics=Physics(v["physics.gravity"]),
+        method=Method(**{k.name: float(v[f"method.{k.name}"]) for k in _TABLES["method"].keys}),
+        time=TimeSpec(end, dt, cfl, dt_max, dt_min),
+        output=OutputSpec(float(v["output.interval"]),
+                          float(v["output.timeseries_interval"]),
+                          bool(v["output.particles"]), bool(v["output.grid"]),
+                          float(v["output.progress_interval"])),
+        probes=tuple(probes),
+        pressure=PressureSpec(options),
+        source=source,
+        source_text=text,
+        overrides=overrides,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------
+
+_SEGMENT = re.compile(r"([A-Za-z0-9_-]+)(?:\[(\d+)\])?")
+_SET = "--set"
+_SET_FORM = "expected KEY=VALUE with a dotted KEY, e.g. method.alpha=0.5"
+_EXCLUSIVE = {("time", "cfl"): "dt", ("time", "dt"): "cfl"}
+
+
+def _override_value(text: str) -> object:
+    try:
+        parsed = tomllib.loads("v = " + text)
+    except tomllib.TOMLDecodeError:
+        return text
+    return parsed["v"] if list(parsed) == ["v"] else text
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
+    """Apply `KEY=VALUE` overrides to parsed TOML `data` in place (and return it).
+
+    KEY is a dotted path of any depth (`tank.walls.top`), a segment may index an array
+    of tables (`fluid.blocks[0].x`); missing tables are created. VALUE is read as a TOML
+    value, else taken as a plain string. Setting `time.cfl` removes `time.dt` and vice
+    versa, so a fixed-step case can be switched to CFL control and back.
+    """
+    if isinstance(overrides, str):
+        raise CaseError(_SET, overrides, "expected a sequence of KEY=VALUE strings")
+    for item in overrides:
+        if not isinstance(item, str) or "=" not in item:
+            raise CaseError(_SET, item, _SET_FORM)
+        key, _, text = item.partition("=")
+        parts = [p.strip() for p in key.split(".")]
+        segs = [_SEGMENT.fullmatch(p) for p in parts]
+        if not key.strip() or not all(segs):
+            raise CaseError(_SET, item, _SET_FORM + "; key segments are [A-Za-z0-9_-]+, "
+                            "optionally indexed as name[i]")
+        value = _override_value(text.strip())
+        node = data
+        for n, m in enumerate(segs):
+            name, index = m.group(1), m.group(2)
+            last = n == len(segs) - 1
+            where = ".".join(parts[: n + 1])
+            if index is not None:
+                arr = node.get(name)
+                if not isinstance(arr, list) or int(index) >= len(arr):
+                    raise CaseError(_SET, item, f"{where}: no such array element")
+                if last:
+                    arr[int(index)] = value
+                    break
+                node = arr[int(index)]
+            elif last:
+                node[name] = value
+            else:
+                node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise CaseError(_SET, item, f"{where} is not a table")
+        if len(parts) == 2 and tuple(parts) in _EXCLUSIVE:
+            sec = data.get(parts[0])
+            if isinstance(sec, dict):
+                sec.pop(_EXCLUSIVE[tuple(parts)], None)
+    return data
+
+
+def _loads(text: str, source: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        msg = str(e)
+        m = re.search(r"at line (\d+)", msg)
+        lines = text.splitlines()
+        line = ""
+        if m and 1 <= int(m.group(1)) <= len(lines):
+            line = lines[int(m.group(1)) - 1].strip()
+        raise CaseError(source, line, f"TOML syntax error: {msg}") from None
+
+
+def parse_case(text: str, source: str = "<string>", overrides: Sequence[str] = ()) -> Case:
+    """Parse and validate a case from TOML `text`; `source` names it in messages.
+
+    The default `name` is the stem of `source` ("case" for a source like "<string>").
+    Raises `CaseError` for any invalid input, identically on every rank.
+    """
+    data = _loads(text, source)
+    if isinstance(overrides, str):
+        raise CaseError(_SET, overrides, "expected a sequence of KEY=VALUE strings")
+    ov = tuple(overrides)
+    apply_overrides(data, ov)
+    return _build(_validate(data, source), source, text, ov)
+
+
+def load_case(path: str | Path, overrides: Sequence[str] = ()) -> Case:
+    """Read, parse and validate the case file `path` (UTF-8 TOML)."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except OSError as e:
+        raise CaseError("case file", str(path), f"cannot be read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise CaseError("case file", str(path), f"is not UTF-8 text ({e.reason})") from None
+    return parse_case(text, str(path), overrides)
+
+
+# --------------------------------------------------------------------------------------
+# The generated reference
+# --------------------------------------------------------------------------------------
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '""' if not v else f'"{v}"'
+    if isinstance(v, float):
+        return _num(v)
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return str(v)
+
+
+def _default_text(key: Key) -> str:
+    if key.default is REQUIRED:
+        return "required"
+    if key.default is None:
+        return "none"
+    if isinstance(key.default, Derived):
+        return key.default.text
+    return f"`{_toml_value(key.default)}`"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _row(key: str, kind: str, default: str, allowed: str, meaning: str) -> str:
+    return "| " + " | ".join(_cell(c) for c in (key, kind, default, allowed, meaning)) + " |"
+
+
+def _key_row(key: Key) -> str:
+    allowed = "; ".join(t for t in (key.check.text if key.check else "", key.note) if t)
+    meaning = key.doc + (f" Unit: {key.unit}." if key.unit else "")
+    return _row(f"`{key.name}`", key.kind.label, _default_text(key), allowed or "any",
+                meaning)
+
+
+_PREAMBLE = """\
+# Case file schema
+
+<!-- Generated by `python -m gimp_par.case --doc > docs/case_schema.md` from the schema
+table in gimp_par/case.py. Do not edit by hand: tests/test_case.py checks it. -->
+
+A case is a TOML file (`cases/*.toml`). Units are SI: m, s, kg (per unit depth), Pa.
+Every key is checked before anything is allocated; an invalid case stops the run with
+one line `KEY = VALUE: what is allowed` (exit code 2), the same on every MPI rank.
+
+- Unknown keys are errors, at any depth. A float accepts integers; a bool is not a number;
+  numbers must be finite.
+- Overrides `--set KEY=VALUE` are applied to the parsed file before validation. KEY is a
+  dotted path of any depth (`tank.walls.top=open`, `method.alpha=0.5`,
+  `fluid.blocks[0].x=[0, 0.1]`); missing tables are created. VALUE is read as a TOML
+  value (`0.5`, `true`, `[0, -9.81]`, `"text"`), or taken as a plain string if it is
+  not one. `--set time.cfl=X` removes `time.dt`, and `--set time.dt=X` removes
+  `time.cfl`, so a case can be switched between fixed and adaptive steps.
+"""
+
+
+def schema_markdown() -> str:
+    """The reference of every key, one table per TOML table (docs/case_schema.md)."""
+    out = [_PREAMBLE]
+    for table in SCHEMA:
+        out.append(f"## {table.heading}\n")
+        out.append(table.doc + "\n")
+        rows = [_key_row(k) for k in table.keys]
+        for sub in SCHEMA:
+            if sub.path and sub.parent == table.path:
+                kind = "array of tables" if sub.array else "table"
+                default = "required" if sub.required else "optional"
+                rows.append(_row(f"`{sub.leaf}`", kind, default, "any",
+                                 f"See {sub.heading}."))
+        if table.entry is not None:
+            e = table.entry
+            name_rule = f"name matching {table.name_pattern}"
+            allowed = "; ".join(t for t in (name_rule, e.check.text if e.check else "",
+                                            e.note) if t)
+            meaning = e.doc + (f" Unit: {e.unit}." if e.unit else "")
+            rows.append(_row("`<name>`", e.kind.label, "none", allowed, meaning))
+        if rows:
+            out.append("| key | type | default | allowed | meaning |\n|---|---|---|---|---|\n"
+                       + "\n".join(rows) + "\n")
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`--doc`: print the schema reference; `CASE [--set K=V ...]`: validate a case."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m gimp_par.case", description=main.__doc__)
+    p.add_argument("--doc", action="store_true", help="print docs/case_schema.md")
+    p.add_argument("case", nargs="?", help="case file to validate")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = p.parse_args(argv)
+    if args.doc:
+        sys.stdout.write(schema_markdown())
+        return 0
+    if args.case is None:
+        p.error("give --doc or a case file")
+    try:
+        case = load_case(args.case, args.set)
+    except CaseError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"{case.name}: ok, {case.nx_cells} x {case.ny_cells} cells, "
+          f"{case.n_particles} particles")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,182 @@
+"""Diagnostics of a run: surge front, residual height, energies, clustering, probes.
+
+Definitions (docs/method.md):
+- surge front: among particles whose centre is within two cells of the floor, sort by x
+  and walk from the left wall while consecutive particles are less than `gap` (two cells)
+  apart; the front is the last one reached plus the particle half-width. Spray that has
+  broken away from the bulk does not count.
+- residual height: the same walk upwards among particles within one cell of the left wall.
+- clustering: the spread (std/mean) of the cell-centre P2G mass over interior cells,
+  i.e. cells more than two cells from any cell with less than 5% of a full cell's mass
+  and from an open side; and the smallest distance between two particles.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+from mpi4py import MPI
+
+from gimp_par.kernels.gimp import S_MC, S_P
+
+
+def connected_extent(values: np.ndarray, start: float, gap: float) -> float:
+    """Largest value reached from `start` through sorted values with steps < gap (m)."""
+    if values.size == 0:
+        return start
+    s = np.sort(values)
+    if s[0] - start >= gap:
+        return start
+    breaks = np.flatnonzero(np.diff(s) >= gap)
+    return float(s[breaks[0]] if breaks.size else s[-1])
+
+
+def front_and_height(
+    comm: MPI.Comm, x: np.ndarray, y: np.ndarray, h: float, half_width: float
+) -> tuple[float, float]:
+    """Surge-front position and residual height at the left wall (m), on every rank."""
+    band_x = x[y < 2.0 * h]
+    col_y = y[x < h]
+    all_x = comm.gather(band_x, root=0)
+    all_y = comm.gather(col_y, root=0)
+    out = np.zeros(2)
+    if comm.Get_rank() == 0:
+        bx = np.concatenate(all_x)
+        cy = np.concatenate(all_y)
+        out[0] = connected_extent(bx, 0.0, 2.0 * h) + half_width if bx.size else 0.0
+        out[1] = connected_extent(cy, 0.0, 2.0 * h) + half_width if cy.size else 0.0
+    comm.Bcast(out, root=0)
+    return float(out[0]), float(out[1])
+
+
+@nb.njit(cache=True)
+def _interior_mass_moments(
+    state: np.ndarray,
+    gi0: int,
+    gj0: int,
+    ci0: int,
+    ci1: int,
+    cj0: int,
+    cj1: int,
+    nxc: int,
+    nyc: int,
+    empty_mass: float,
+    open_sides: np.ndarray,
+    band: int,
+) -> tuple[float, float, float]:
+    """Count, sum and sum of squares of the cell mass over the owned interior cells."""
+    gny, gnx = state.shape[0], state.shape[1]
+    cnt = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for j in range(cj0, cj1):
+        for i in range(ci0, ci1):
+            if open_sides[0] == 1 and i < band:
+                continue
+            if open_sides[1] == 1 and i >= nxc - band:
+                continue
+            if open_sides[2] == 1 and j < band:
+                continue
+            if open_sides[3] == 1 and j >= nyc - band:
+                continue
+            ok = True
+            for jj in range(j - band, j + band + 1):
+                if not ok:
+                    break
+                if jj < 0 or jj >= nyc:
+                    continue
+                for ii in range(i - band, i + band + 1):
+                    if ii < 0 or ii >= nxc:
+                        continue
+                    jl, il = jj - gj0, ii - gi0
+                    if jl < 0 or jl >= gny or il < 0 or il >= gnx:
+                        continue
+                    if state[jl, il, S_MC] < empty_mass:
+                        ok = False
+                        break
+            if ok:
+                m = state[j - gj0, i - gi0, S_MC]
+                cnt += 1.0
+                s1 += m
+                s2 += m * m
+    return cnt, s1, s2
+
+
+def mass_spread(
+    comm: MPI.Comm,
+    state: np.ndarray,
+    origin: tuple[int, int],
+    owned: tuple[int, int, int, int],
+    nxc: int,
+    nyc: int,
+    full_mass: float,
+    wall_flags: np.ndarray,
+) -> tuple[float, int]:
+    """std/mean of interior cell mass and the number of interior cells (global)."""
+    open_sides = (1 - np.asarray(wall_flags)).astype(np.int64)
+    cnt, s1, s2 = _interior_mass_moments(
+        state, origin[0], origin[1], *owned, nxc, nyc, 0.05 * full_mass, open_sides, 2
+    )
+    tot = np.array([cnt, s1, s2])
+    comm.Allreduce(MPI.IN_PLACE, tot, op=MPI.SUM)
+    cnt, s1, s2 = tot
+    if cnt < 1:
+        return float("nan"), 0
+    mean = s1 / cnt
+    var = max(s2 / cnt - mean * mean, 0.0)
+    return float(np.sqrt(var) / mean), int(cnt)
+
+
+def probe_pressures(
+    comm: MPI.Comm,
+    probes: list[tuple[str, float, float]],
+    state: np.ndarray,
+    origin: tuple[int, int],
+    owned: tuple[int, int, int, int],
+    h: float,
+    nxc: int,
+    nyc: int,
+) -> dict[str, float]:
+    """Bilinear interpolation of the cell pressure (Pa) at each named probe point."""
+    vals = np.zeros(len(probes))
+    ci0, ci1, cj0, cj1 = owned
+    gi0, gj0 = origin
+    for k, (_, px, py) in enumerate(probes):
+        i, j = int(px // h), int(py // h)
+        i, j = min(max(i, 0), nxc - 1), min(max(j, 0), nyc - 1)
+        if not (ci0 <= i < ci1 and cj0 <= j < cj1):
+            continue
+        fx, fy = px / h - 0.5, py / h - 0.5
+        i0 = min(max(int(np.floor(fx)), 0), nxc - 2)
+        j0 = min(max(int(np.floor(fy)), 0), nyc - 2)
+        tx = min(max(fx - i0, 0.0), 1.0)
+        ty = min(max(fy - j0, 0.0), 1.0)
+
+        def pv(ii: int, jj: int) -> float:
+            return float(state[jj - gj0, ii - gi0, S_P])
+
+        vals[k] = (
+            (1 - tx) * (1 - ty) * pv(i0, j0)
+            + tx * (1 - ty) * pv(i0 + 1, j0)
+            + (1 - tx) * ty * pv(i0, j0 + 1)
+            + tx * ty * pv(i0 + 1, j0 + 1)
+        )
+    comm.Allreduce(MPI.IN_PLACE, vals, op=MPI.SUM)
+    return {name: float(vals[k]) for k, (name, _, _) in enumerate(probes)}
+
+
+def energies(
+    comm: MPI.Comm,
+    mass: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    gravity: tuple[float, float],
+) -> tuple[float, float, float]:
+    """Kinetic and potential energy (J per unit depth) and total mass (kg per unit depth)."""
+    ke = 0.5 * float(np.dot(mass, u * u + v * v))
+    pe = -float(np.dot(mass, gravity[0] * x + gravity[1] * y))
+    out = np.array([ke, pe, float(mass.sum())])
+    comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
+    return float(out[0]), float(out[1]), float(out[2])

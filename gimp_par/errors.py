@@ -1,0 +1,29 @@
+"""Error types and the MPI-safe ways a run ends.
+
+`CaseError` is bad input (a case file or command line): one line, exit code 2, raised
+identically on every rank because every rank validates the same text. Anything else
+that escapes on one rank ends the whole job through `MPI.Abort`, so no rank hangs.
+"""
+
+from __future__ import annotations
+
+EXIT_BAD_INPUT = 2
+EXIT_RUNTIME_FAILURE = 3
+
+
+class CaseError(ValueError):
+    """Invalid case or command-line input; the message names key, value and what is allowed."""
+
+    def __init__(self, key: str, value: object, allowed: str) -> None:
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{key} = {value!r}: {allowed}")
+
+
+class SimulationError(RuntimeError):
+    """The run cannot go on (non-finite values, particles escaping, solver divergence)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {message}")

@@ -1,0 +1,204 @@
+"""The domain-decomposed staggered (MAC) grid on two PETSc DMDAs.
+
+`cda` holds one unknown per cell (the pressure); `nda` holds the staggered node fields
+of design.md (u face, v face and cell centre under one index) with ghosts wide enough
+for the GIMP supports and the SPH pressure fit. Both DMDAs share the process grid, so a
+rank owns cell `(i, j)` exactly when it owns node `(i, j)`. This module owns the grid's
+communication: the reverse scatter-add after P2G and the ghost fills.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+N_P2G_FIELDS = 5  # F_MU, F_PU, F_MV, F_PV, F_MC (design.md)
+N_STATE_FIELDS = 8  # S_UOLD .. S_MC (design.md)
+WALL_SIDES = ("left", "right", "bottom", "top")
+
+
+@dataclass(frozen=True)
+class Box:
+    """A half-open index box `[i0, i1) x [j0, j1)` in global node/cell indices."""
+
+    i0: int
+    i1: int
+    j0: int
+    j1: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, columns) = (j extent, i extent), the numpy shape of the box."""
+        return (self.j1 - self.j0, self.i1 - self.i0)
+
+
+class Grid:
+    """The MAC grid of a tank `[0, nxc h] x [0, nyc h]`, split over the ranks of `comm`.
+
+    Parameters: `nxc, nyc` cells, cell size `h` (m), `wall_flags` 1 = wall (prescribed
+    zero normal velocity), 0 = open (p = 0 outside), in the order left, right, bottom,
+    top; `ghost_width` in cells (>= 2 for G2P).
+    """
+
+    def __init__(
+        self,
+        comm: MPI.Comm,
+        nxc: int,
+        nyc: int,
+        h: float,
+        wall_flags: tuple[int, int, int, int],
+        ghost_width: int,
+    ) -> None:
+        if ghost_width < 2:
+            raise ValueError("ghost_width must be >= 2 for the uGIMP supports")
+        self.comm = comm
+        self.nxc, self.nyc, self.h = nxc, nyc, h
+        self.wall_flags = np.asarray(wall_flags, dtype=np.int64)
+        self.ghost_width = ghost_width
+        pcomm = PETSc.Comm(comm)
+        self.cda = PETSc.DMDA().create(
+            dim=2,
+            dof=1,
+            sizes=(nxc, nyc),
+            stencil_type=PETSc.DMDA.StencilType.STAR,
+            stencil_width=1,
+            comm=pcomm,
+        )
+        px, py = self.cda.getProcSizes()
+        lx, ly = (np.asarray(r, dtype=np.int64) for r in self.cda.getOwnershipRanges())
+        if lx.min() < ghost_width or ly.min() < ghost_width:
+            raise ValueError(
+                f"each rank needs at least {ghost_width} cells per direction; "
+                f"got ownership ranges x={lx.tolist()} y={ly.tolist()}: use fewer ranks"
+            )
+        lxn, lyn = lx.copy(), ly.copy()
+        lxn[-1] += 1
+        lyn[-1] += 1
+        self.proc_sizes = (px, py)
+        self.cell_ranges_x = np.concatenate([[0], np.cumsum(lx)])
+        self.cell_ranges_y = np.concatenate([[0], np.cumsum(ly)])
+
+        def node_da(dof: int) -> PETSc.DMDA:
+            return PETSc.DMDA().create(
+                dim=2,
+                dof=dof,
+                sizes=(nxc + 1, nyc + 1),
+                proc_sizes=(px, py),
+                ownership_ranges=(lxn.tolist(), lyn.tolist()),
+                stencil_type=PETSc.DMDA.StencilType.BOX,
+                stencil_width=ghost_width,
+                comm=pcomm,
+            )
+
+        self.p2g_da = node_da(N_P2G_FIELDS)
+        self.state_da = node_da(N_STATE_FIELDS)
+        (cx0, cx1), (cy0, cy1) = self.cda.getRanges()
+        self.owned_cells = Box(cx0, cx1, cy0, cy1)
+        (nx0, nx1), (ny0, ny1) = self.p2g_da.getRanges()
+        self.owned_nodes = Box(nx0, nx1, ny0, ny1)
+        (gx0, gx1), (gy0, gy1) = self.p2g_da.getGhostRanges()
+        self.ghost_nodes = Box(gx0, gx1, gy0, gy1)
+        # owned nodes inside the local ghosted array
+        self.own_slice = (
+            slice(ny0 - gy0, ny1 - gy0),
+            slice(nx0 - gx0, nx1 - gx0),
+        )
+        (pgx0, pgx1), (pgy0, pgy1) = self.cda.getGhostRanges()
+        self.cell_ghost = Box(pgx0, pgx1, pgy0, pgy1)
+        self.p2g_global = self.p2g_da.createGlobalVec()
+        self.p2g_local = self.p2g_da.createLocalVec()
+        self.state_global = self.state_da.createGlobalVec()
+        self.state_local = self.state_da.createLocalVec()
+        me = comm.Get_rank()
+        ri, rj = me % px, me // px
+        self.neighbour_ranks = sorted(
+            (ri + di) + px * (rj + dj)
+            for dj in (-1, 0, 1)
+            for di in (-1, 0, 1)
+            if (di or dj) and 0 <= ri + di < px and 0 <= rj + dj < py
+        )
+
+    # -- geometry --------------------------------------------------------------------
+    @property
+    def origin(self) -> tuple[int, int]:
+        """Global (i, j) of element [0, 0] of every local ghosted node array."""
+        return (self.ghost_nodes.i0, self.ghost_nodes.j0)
+
+    @property
+    def length(self) -> tuple[float, float]:
+        """Tank width and height (m)."""
+        return (self.nxc * self.h, self.nyc * self.h)
+
+    def owner_of_cells(self, ci: np.ndarray, cj: np.ndarray) -> np.ndarray:
+        """The rank owning each cell `(ci, cj)` (PETSc rank order: i fastest)."""
+        px, _ = self.proc_sizes
+        ri = np.searchsorted(self.cell_ranges_x, ci, side="right") - 1
+        rj = np.searchsorted(self.cell_ranges_y, cj, side="right") - 1
+        return (ri + px * rj).astype(np.int32)
+
+    def rank_cell_box(self, rank: int) -> Box:
+        """The cells owned by `rank`."""
+        px, _ = self.proc_sizes
+        ri, rj = rank % px, rank // px
+        return Box(
+            int(self.cell_ranges_x[ri]),
+            int(self.cell_ranges_x[ri + 1]),
+            int(self.cell_ranges_y[rj]),
+            int(self.cell_ranges_y[rj + 1]),
+        )
+
+    # -- local arrays ---------------------------------------------------------------
+    def local_view(self, vec: PETSc.Vec, dof: int) -> np.ndarray:
+        """A writable (gny, gnx, dof) view of a local ghosted vector.
+
+        Take a fresh view each step before writing: getArray marks the vector changed
+        at the time of the call, which keeps PETSc's cached norms honest.
+        """
+        gny, gnx = self.ghost_nodes.shape
+        return vec.getArray().reshape(gny, gnx, dof)
+
+    def owned_view(self, vec: PETSc.Vec, dof: int) -> np.ndarray:
+        """A writable (ny, nx, dof) view of the owned part of a global node vector."""
+        ny, nx = self.owned_nodes.shape
+        return vec.getArray().reshape(ny, nx, dof)
+
+    # -- communication --------------------------------------------------------------
+    def reverse_scatter_add(self) -> None:
+        """Add ghost contributions of `p2g_local` to their owners, then refill the ghosts.
+
+        After this, `p2g_local` holds on every owned and ghost node the complete sum over
+        all ranks' particles (the values are identical on every rank that sees the node).
+        """
+        self.p2g_global.zeroEntries()
+        self.p2g_da.localToGlobal(self.p2g_local, self.p2g_global, addv=PETSc.InsertMode.ADD_VALUES)
+        self.p2g_da.globalToLocal(
+            self.p2g_global, self.p2g_local, addv=PETSc.InsertMode.INSERT_VALUES
+        )
+
+    def fill_state_ghosts(self) -> None:
+        """Copy the owned values of `state_global` into every rank's ghosted `state_local`."""
+        self.state_da.globalToLocal(
+            self.state_global, self.state_local, addv=PETSc.InsertMode.INSERT_VALUES
+        )
+
+    def destroy(self) -> None:
+        """Free the PETSc objects (collective)."""
+        for obj in (
+            self.p2g_global,
+            self.p2g_local,
+            self.state_global,
+            self.state_local,
+            self.p2g_da,
+            self.state_da,
+            self.cda,
+        ):
+            obj.destroy()
+
+
+def ghost_width_for(h: float, sph_radius_m: float) -> int:
+    """Ghost width (cells) covering G2P (2 cells) and the SPH pressure fit radius."""
+    return max(2, math.ceil(sph_radius_m / h - 1e-12) + 1)

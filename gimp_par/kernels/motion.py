@@ -1,0 +1,153 @@
+"""Numba kernels of the particle update: the eq. 8 blend and the move (no MPI)."""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def _ramp(d: float, half_width: float, ramp_width: float, beta: float) -> float:
+    """beta_a for a particle at distance d (m) from a wall: 1 touching it, beta far away."""
+    if ramp_width <= 0.0 or d == np.inf:
+        return beta
+    s = (d - half_width) / ramp_width
+    if s < 0.0:
+        s = 0.0
+    if s > 1.0:
+        s = 1.0
+    return 1.0 - (1.0 - beta) * s
+
+
+@nb.njit(cache=True)
+def component_wall_distances(
+    x: float, y: float, walls: np.ndarray, noslip: np.ndarray, lx: float, ly: float
+) -> tuple[float, float]:
+    """Distances (m) to the nearest wall that prescribes u, and the nearest that prescribes v.
+
+    On the MAC grid a wall prescribes its normal velocity (u on left/right walls, v on
+    bottom/top); a no-slip wall prescribes the tangential one too. Open sides prescribe
+    nothing.
+    """
+    du = np.inf
+    dv = np.inf
+    if walls[0] == 1:
+        du = min(du, x)
+        if noslip[0] == 1:
+            dv = min(dv, x)
+    if walls[1] == 1:
+        du = min(du, lx - x)
+        if noslip[1] == 1:
+            dv = min(dv, lx - x)
+    if walls[2] == 1:
+        dv = min(dv, y)
+        if noslip[2] == 1:
+            du = min(du, y)
+    if walls[3] == 1:
+        dv = min(dv, ly - y)
+        if noslip[3] == 1:
+            du = min(du, ly - y)
+    return du, dv
+
+
+@nb.njit(cache=True)
+def blend_velocities(
+    u: np.ndarray,
+    v: np.ndarray,
+    mass: np.ndarray,
+    vol: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    u_mpm: np.ndarray,
+    v_mpm: np.ndarray,
+    grad_px: np.ndarray,
+    grad_py: np.ndarray,
+    n: int,
+    dt: float,
+    gx: float,
+    gy: float,
+    beta: float,
+    half_width: float,
+    ramp_width: float,
+    walls: np.ndarray,
+    noslip: np.ndarray,
+    lx: float,
+    ly: float,
+) -> None:
+    """v = beta_a v_MPM + (1 - beta_a) v_SPH in place, v_SPH = v + dt (g - grad p / rho).
+
+    Eq. 8 with beta raised near prescribed velocities, per component: beta_a = 1 for a
+    particle whose domain touches a wall that prescribes that component, falling
+    linearly to `beta` over `ramp_width` (m). grad p in Pa/m, rho = mass/vol (kg/m^3).
+    """
+    for a in range(n):
+        if beta >= 1.0:
+            u[a] = u_mpm[a]
+            v[a] = v_mpm[a]
+            continue
+        du, dv = component_wall_distances(x[a], y[a], walls, noslip, lx, ly)
+        bu = _ramp(du, half_width, ramp_width, beta)
+        bv = _ramp(dv, half_width, ramp_width, beta)
+        rho = mass[a] / vol[a]
+        us = u[a] + dt * (gx - grad_px[a] / rho)
+        vs = v[a] + dt * (gy - grad_py[a] / rho)
+        u[a] = bu * u_mpm[a] + (1.0 - bu) * us
+        v[a] = bv * v_mpm[a] + (1.0 - bv) * vs
+
+
+@nb.njit(cache=True)
+def advance_particles(
+    x: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    n: int,
+    dt: float,
+    half_width: float,
+    walls: np.ndarray,
+    lx: float,
+    ly: float,
+    keep: np.ndarray,
+) -> int:
+    """x += dt v. At a wall the particle's domain stays inside the tank and its velocity
+    into the wall is removed; a particle whose centre crosses an open side leaves the run
+    (keep[a] = False). Returns the number removed."""
+    removed = 0
+    for a in range(n):
+        xa = x[a] + dt * u[a]
+        ya = y[a] + dt * v[a]
+        k = True
+        if xa < half_width:
+            if walls[0] == 1:
+                xa = half_width
+                if u[a] < 0.0:
+                    u[a] = 0.0
+            elif xa < 0.0:
+                k = False
+        if xa > lx - half_width:
+            if walls[1] == 1:
+                xa = lx - half_width
+                if u[a] > 0.0:
+                    u[a] = 0.0
+            elif xa > lx:
+                k = False
+        if ya < half_width:
+            if walls[2] == 1:
+                ya = half_width
+                if v[a] < 0.0:
+                    v[a] = 0.0
+            elif ya < 0.0:
+                k = False
+        if ya > ly - half_width:
+            if walls[3] == 1:
+                ya = ly - half_width
+                if v[a] > 0.0:
+                    v[a] = 0.0
+            elif ya > ly:
+                k = False
+        x[a] = xa
+        y[a] = ya
+        keep[a] = k
+        if not k:
+            removed += 1
+    return removed

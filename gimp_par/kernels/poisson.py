@@ -1,0 +1,344 @@
+"""Numba kernels of the variational pressure projection (no MPI).
+
+The discrete problem (docs/method.md): minimise sum_f rho_f h^2 |v_f - v*_f|^2 / (2 dt)
+subject to (D v)_c = 0 in every cell of the tank. Its optimality conditions give, per
+cell c, with k_f = rho0 / rho_f on each face f of c that is an unknown,
+
+    sum_f k_f (p_c - p_nb(f)) = -(rho0 h / dt) * (u*_E - u*_W + v*_N - v*_S)
+
+(p_nb = 0 and k_f doubled on an open-boundary face: p = 0 on the boundary itself;
+wall faces are not unknowns and carry their prescribed velocity 0), and afterwards
+v_f = v*_f - dt / rho_f * (G p)_f. Face arrays are local ghosted `[jl, il]` arrays
+(design.md); a face's density is the P2G mass density with the light-phase floor.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+# P2G fields
+F_MU, F_PU, F_MV, F_PV, F_MC = 0, 1, 2, 3, 4
+# state fields
+S_UOLD, S_UNEW, S_UW, S_VOLD, S_VNEW, S_VW, S_P, S_MC = 0, 1, 2, 3, 4, 5, 6, 7
+
+# face arrays produced by face_velocities (last axis of `faces`)
+FA_RHO_U, FA_USTAR, FA_UOLD, FA_UW, FA_RHO_V, FA_VSTAR, FA_VOLD, FA_VW = range(8)
+N_FACE_FIELDS = 8
+
+
+@nb.njit(cache=True)
+def _ghost_tangential(value: float, noslip: int) -> float:
+    """Mirror value of a tangential velocity across a wall (no-slip: -u, free-slip/open: u)."""
+    return -value if noslip == 1 else value
+
+
+@nb.njit(cache=True)
+def face_velocities(
+    acc: np.ndarray,
+    prev: np.ndarray,
+    gi0: int,
+    gj0: int,
+    nxc: int,
+    nyc: int,
+    h: float,
+    air_mass: float,
+    dt: float,
+    gx: float,
+    gy: float,
+    nu: float,
+    walls: np.ndarray,
+    noslip: np.ndarray,
+    faces: np.ndarray,
+) -> None:
+    """Face densities, velocities after P2G and intermediate velocities v* (local array).
+
+    acc: summed P2G fields (gny, gnx, 5); prev: last step's state (gny, gnx, 8), whose
+    S_UNEW/S_VNEW keep the light phase's velocity (air memory); air_mass = rho_min h^2
+    (kg per unit depth); nu kinematic viscosity (m^2/s, 0 = not modelled); walls/noslip:
+    flags for left, right, bottom, top. Writes `faces` (gny, gnx, N_FACE_FIELDS).
+    """
+    gny, gnx = acc.shape[0], acc.shape[1]
+    h2 = h * h
+    for jl in range(gny):
+        j = gj0 + jl
+        for il in range(gnx):
+            i = gi0 + il
+            # ---- u face (i, j)
+            if i <= nxc and j < nyc:
+                m = acc[jl, il, F_MU]
+                mom = acc[jl, il, F_PU]
+                m_air = air_mass - m if m < air_mass else 0.0
+                u_old = (mom + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
+                wall = (i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
+                faces[jl, il, FA_RHO_U] = (m + m_air) / h2
+                if wall:
+                    faces[jl, il, FA_UOLD] = mom / m if m > 0.0 else 0.0
+                    faces[jl, il, FA_USTAR] = 0.0
+                    faces[jl, il, FA_UW] = 1.0
+                else:
+                    us = u_old + dt * gx
+                    if nu > 0.0 and m > 0.0 and 0 < il < gnx - 1 and 0 < jl < gny - 1:
+                        uc = u_old
+                        ue = (
+                            prev_mix(acc, prev, jl, il + 1, F_MU, F_PU, S_UNEW, air_mass)
+                            if i + 1 <= nxc
+                            else uc
+                        )
+                        uw = (
+                            prev_mix(acc, prev, jl, il - 1, F_MU, F_PU, S_UNEW, air_mass)
+                            if i - 1 >= 0
+                            else uc
+                        )
+                        if j + 1 < nyc:
+                            un = prev_mix(acc, prev, jl + 1, il, F_MU, F_PU, S_UNEW, air_mass)
+                        else:
+                            un = _ghost_tangential(uc, noslip[3])
+                        if j - 1 >= 0:
+                            u_s = prev_mix(acc, prev, jl - 1, il, F_MU, F_PU, S_UNEW, air_mass)
+                        else:
+                            u_s = _ghost_tangential(uc, noslip[2])
+                        us += dt * nu * (ue + uw + un + u_s - 4.0 * uc) / h2
+                    faces[jl, il, FA_UOLD] = u_old
+                    faces[jl, il, FA_USTAR] = us
+                    faces[jl, il, FA_UW] = 1.0 if m > 0.0 else 0.0
+            else:
+                faces[jl, il, FA_RHO_U] = 1.0
+                faces[jl, il, FA_USTAR] = 0.0
+                faces[jl, il, FA_UOLD] = 0.0
+                faces[jl, il, FA_UW] = 0.0
+            # ---- v face (i, j)
+            if i < nxc and j <= nyc:
+                m = acc[jl, il, F_MV]
+                mom = acc[jl, il, F_PV]
+                m_air = air_mass - m if m < air_mass else 0.0
+                v_old = (mom + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
+                wall = (j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
+                faces[jl, il, FA_RHO_V] = (m + m_air) / h2
+                if wall:
+                    faces[jl, il, FA_VOLD] = mom / m if m > 0.0 else 0.0
+                    faces[jl, il, FA_VSTAR] = 0.0
+                    faces[jl, il, FA_VW] = 1.0
+                else:
+                    vs = v_old + dt * gy
+                    if nu > 0.0 and m > 0.0 and 0 < il < gnx - 1 and 0 < jl < gny - 1:
+                        vc = v_old
+                        vn = (
+                            prev_mix(acc, prev, jl + 1, il, F_MV, F_PV, S_VNEW, air_mass)
+                            if j + 1 <= nyc
+                            else vc
+                        )
+                        v_s = (
+                            prev_mix(acc, prev, jl - 1, il, F_MV, F_PV, S_VNEW, air_mass)
+                            if j - 1 >= 0
+                            else vc
+                        )
+                        if i + 1 < nxc:
+                            ve = prev_mix(acc, prev, jl, il + 1, F_MV, F_PV, S_VNEW, air_mass)
+                        else:
+                            ve = _ghost_tangential(vc, noslip[1])
+                        if i - 1 >= 0:
+                            vw = prev_mix(acc, prev, jl, il - 1, F_MV, F_PV, S_VNEW, air_mass)
+                        else:
+                            vw = _ghost_tangential(vc, noslip[0])
+                        vs += dt * nu * (ve + vw + vn + v_s - 4.0 * vc) / h2
+                    faces[jl, il, FA_VOLD] = v_old
+                    faces[jl, il, FA_VSTAR] = vs
+                    faces[jl, il, FA_VW] = 1.0 if m > 0.0 else 0.0
+            else:
+                faces[jl, il, FA_RHO_V] = 1.0
+                faces[jl, il, FA_VSTAR] = 0.0
+                faces[jl, il, FA_VOLD] = 0.0
+                faces[jl, il, FA_VW] = 0.0
+
+
+@nb.njit(cache=True)
+def prev_mix(
+    acc: np.ndarray,
+    prev: np.ndarray,
+    jl: int,
+    il: int,
+    fm: int,
+    fp: int,
+    snew: int,
+    air_mass: float,
+) -> float:
+    """The mixture velocity (particles + light phase) of one face after P2G (m/s)."""
+    m = acc[jl, il, fm]
+    m_air = air_mass - m if m < air_mass else 0.0
+    return (acc[jl, il, fp] + m_air * prev[jl, il, snew]) / (m + m_air)
+
+
+@nb.njit(cache=True)
+def assemble(
+    faces: np.ndarray,
+    gi0: int,
+    gj0: int,
+    ci0: int,
+    ci1: int,
+    cj0: int,
+    cj1: int,
+    nxc: int,
+    nyc: int,
+    h: float,
+    dt: float,
+    rho0: float,
+    walls: np.ndarray,
+    values: np.ndarray,
+    rhs: np.ndarray,
+) -> None:
+    """Matrix values (CSR order S, W, C, E, N over existing neighbours) and right-hand side.
+
+    Rows are the owned cells `[ci0, ci1) x [cj0, cj1)` in row-major order (j outer),
+    matching `pressure.csr_pattern`. Units: values dimensionless, rhs Pa.
+    """
+    pos = 0
+    row = 0
+    scale = rho0 * h / dt
+    for j in range(cj0, cj1):
+        jl = j - gj0
+        for i in range(ci0, ci1):
+            il = i - gi0
+            kw = rho0 / faces[jl, il, FA_RHO_U]
+            ke = rho0 / faces[jl, il + 1, FA_RHO_U]
+            ks = rho0 / faces[jl, il, FA_RHO_V]
+            kn = rho0 / faces[jl + 1, il, FA_RHO_V]
+            diag = 0.0
+            # south
+            if j > 0:
+                values[pos] = -ks
+                pos += 1
+                diag += ks
+            elif walls[2] == 0:
+                diag += 2.0 * ks
+            # west
+            if i > 0:
+                values[pos] = -kw
+                pos += 1
+                diag += kw
+            elif walls[0] == 0:
+                diag += 2.0 * kw
+            cpos = pos
+            pos += 1
+            # east
+            if i < nxc - 1:
+                values[pos] = -ke
+                pos += 1
+                diag += ke
+            elif walls[1] == 0:
+                diag += 2.0 * ke
+            # north
+            if j < nyc - 1:
+                values[pos] = -kn
+                pos += 1
+                diag += kn
+            elif walls[3] == 0:
+                diag += 2.0 * kn
+            values[cpos] = diag
+            div = (
+                faces[jl, il + 1, FA_USTAR]
+                - faces[jl, il, FA_USTAR]
+                + faces[jl + 1, il, FA_VSTAR]
+                - faces[jl, il, FA_VSTAR]
+            )
+            rhs[row] = -scale * div
+            row += 1
+
+
+@nb.njit(cache=True)
+def project(
+    faces: np.ndarray,
+    acc: np.ndarray,
+    gi0: int,
+    gj0: int,
+    pres: np.ndarray,
+    pi0: int,
+    pj0: int,
+    ni0: int,
+    ni1: int,
+    nj0: int,
+    nj1: int,
+    nxc: int,
+    nyc: int,
+    h: float,
+    dt: float,
+    walls: np.ndarray,
+    state: np.ndarray,
+) -> None:
+    """v_f = v*_f - dt/rho_f (G p)_f on the owned nodes; fill the owned state array.
+
+    pres: cell pressures (Pa) on the pressure DMDA's ghosted local array, origin
+    (pi0, pj0); state: owned (ny, nx, 8) block for nodes `[ni0, ni1) x [nj0, nj1)`.
+    """
+    for j in range(nj0, nj1):
+        jl = j - gj0
+        for i in range(ni0, ni1):
+            il = i - gi0
+            so = state[j - nj0, i - ni0]
+            # u face
+            if i <= nxc and j < nyc:
+                wall = (i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
+                if wall:
+                    unew = 0.0
+                else:
+                    if i == 0:
+                        grad = pres[j - pj0, i - pi0] / (0.5 * h)
+                    elif i == nxc:
+                        grad = -pres[j - pj0, i - 1 - pi0] / (0.5 * h)
+                    else:
+                        grad = (pres[j - pj0, i - pi0] - pres[j - pj0, i - 1 - pi0]) / h
+                    unew = faces[jl, il, FA_USTAR] - dt / faces[jl, il, FA_RHO_U] * grad
+                so[S_UOLD] = faces[jl, il, FA_UOLD]
+                so[S_UNEW] = unew
+                so[S_UW] = faces[jl, il, FA_UW]
+            else:
+                so[S_UOLD] = 0.0
+                so[S_UNEW] = 0.0
+                so[S_UW] = 0.0
+            # v face
+            if i < nxc and j <= nyc:
+                wall = (j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
+                if wall:
+                    vnew = 0.0
+                else:
+                    if j == 0:
+                        grad = pres[j - pj0, i - pi0] / (0.5 * h)
+                    elif j == nyc:
+                        grad = -pres[j - 1 - pj0, i - pi0] / (0.5 * h)
+                    else:
+                        grad = (pres[j - pj0, i - pi0] - pres[j - 1 - pj0, i - pi0]) / h
+                    vnew = faces[jl, il, FA_VSTAR] - dt / faces[jl, il, FA_RHO_V] * grad
+                so[S_VOLD] = faces[jl, il, FA_VOLD]
+                so[S_VNEW] = vnew
+                so[S_VW] = faces[jl, il, FA_VW]
+            else:
+                so[S_VOLD] = 0.0
+                so[S_VNEW] = 0.0
+                so[S_VW] = 0.0
+            if i < nxc and j < nyc:
+                so[S_P] = pres[j - pj0, i - pi0]
+                so[S_MC] = acc[jl, il, F_MC]
+            else:
+                so[S_P] = 0.0
+                so[S_MC] = 0.0
+
+
+@nb.njit(cache=True)
+def max_divergence(
+    state: np.ndarray, gi0: int, gj0: int, ci0: int, ci1: int, cj0: int, cj1: int, h: float
+) -> float:
+    """Largest |div v| (1/s) of the projected velocities over the owned cells (ghosted state)."""
+    worst = 0.0
+    for j in range(cj0, cj1):
+        jl = j - gj0
+        for i in range(ci0, ci1):
+            il = i - gi0
+            d = (
+                state[jl, il + 1, S_UNEW]
+                - state[jl, il, S_UNEW]
+                + state[jl + 1, il, S_VNEW]
+                - state[jl, il, S_VNEW]
+            ) / h
+            if abs(d) > worst:
+                worst = abs(d)
+    return worst

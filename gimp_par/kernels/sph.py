@@ -1,0 +1,311 @@
+"""SPH kernels: quintic spline, least-squares particle pressure, cell list, and the
+SPH pressure gradient with hydrostatic wall mirrors (METHOD.md section 5, eq. 7).
+
+Numba only, no MPI. Units SI: m, Pa, kg per unit depth, m^2 for 2D volumes.
+Local ghosted arrays follow docs/design.md: ``state[jl, il, field]``, global index
+``(gi0, gj0)`` of ``state[0, 0]``.
+
+Kernel support: the case gives an influence RADIUS ``R = sph_radius * spacing``; the
+quintic spline has support ``3 hs``, so every kernel here uses ``hs = R / 3``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+# State field indices of docs/design.md: S_P = 6 cell pressure (Pa), S_MC = 7 cell mass
+from gimp_par.kernels.gimp import S_MC, S_P
+
+# Relative determinant below which the 3x3 least-squares normal matrix counts as
+# singular (det / product of its diagonal, a number in [0, 1] for an SPD matrix).
+LS_DET_TOL = 1.0e-6
+
+
+# --------------------------------------------------------------------------- kernel
+@numba.njit(cache=True)
+def quintic_w(r, hs):
+    """Quintic spline W(r) (1/m^2), Morris, Fox & Zhu 1997 (2D); r, hs in m, support 3hs."""
+    q = r / hs
+    if q >= 3.0:
+        return 0.0
+    sigma = 7.0 / (478.0 * math.pi * hs * hs)
+    t3 = 3.0 - q
+    w = t3 * t3 * t3 * t3 * t3
+    if q < 2.0:
+        t2 = 2.0 - q
+        w -= 6.0 * t2 * t2 * t2 * t2 * t2
+        if q < 1.0:
+            t1 = 1.0 - q
+            w += 15.0 * t1 * t1 * t1 * t1 * t1
+    return sigma * w
+
+
+@numba.njit(cache=True)
+def quintic_dwdr(r, hs):
+    """dW/dr (1/m^3) of the quintic spline; r, hs in m. Zero at r = 0 and r >= 3 hs."""
+    q = r / hs
+    if q >= 3.0:
+        return 0.0
+    sigma = 7.0 / (478.0 * math.pi * hs * hs)
+    t3 = 3.0 - q
+    d = -5.0 * t3 * t3 * t3 * t3
+    if q < 2.0:
+        t2 = 2.0 - q
+        d += 30.0 * t2 * t2 * t2 * t2
+        if q < 1.0:
+            t1 = 1.0 - q
+            d -= 75.0 * t1 * t1 * t1 * t1
+    return sigma * d / hs
+
+
+# ------------------------------------------------------- least-squares pressure
+@numba.njit(cache=True)
+def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
+    """Particle pressure (Pa) by a weighted linear least-squares fit of cell pressures.
+
+    For each particle a < n at (x[a], y[a]) (m), fit p = c0 + c.(x - x_a) over the valid
+    cell centres ((i+1/2)h, (j+1/2)h) strictly within ``radius`` (m) that carry mass
+    (state[.., S_MC] > 0), weights W(r, radius/3); out_p[a] = c0. Falls back to the
+    weighted mean when the normal matrix is (near-)singular (< 3 non-collinear cells),
+    to 0.0 when no cell qualifies. Returns the number of (particle, cell) pairs skipped
+    because the cell lies outside the local array (the ghost width is too small).
+    """
+    gny = state.shape[0]
+    gnx = state.shape[1]
+    hs = radius / 3.0
+    r2max = radius * radius
+    skipped = 0
+    for a in range(n):
+        xa = x[a]
+        ya = y[a]
+        i_lo = max(int(math.ceil((xa - radius) / h - 0.5)), 0)
+        i_hi = min(int(math.floor((xa + radius) / h - 0.5)), nxc - 1)
+        j_lo = max(int(math.ceil((ya - radius) / h - 0.5)), 0)
+        j_hi = min(int(math.floor((ya + radius) / h - 0.5)), nyc - 1)
+        # normal matrix in coordinates scaled by radius (dimensionless)
+        s00 = 0.0
+        s01 = 0.0
+        s02 = 0.0
+        s11 = 0.0
+        s12 = 0.0
+        s22 = 0.0
+        b0 = 0.0
+        b1 = 0.0
+        b2 = 0.0
+        for j in range(j_lo, j_hi + 1):
+            dy = (j + 0.5) * h - ya
+            for i in range(i_lo, i_hi + 1):
+                dx = (i + 0.5) * h - xa
+                rr = dx * dx + dy * dy
+                if rr >= r2max:
+                    continue
+                il = i - gi0
+                jl = j - gj0
+                if il < 0 or il >= gnx or jl < 0 or jl >= gny:
+                    skipped += 1
+                    continue
+                if not (state[jl, il, S_MC] > 0.0):
+                    continue
+                w = quintic_w(math.sqrt(rr), hs)
+                pc = state[jl, il, S_P]
+                ex = dx / radius
+                ey = dy / radius
+                s00 += w
+                s01 += w * ex
+                s02 += w * ey
+                s11 += w * ex * ex
+                s12 += w * ex * ey
+                s22 += w * ey * ey
+                b0 += w * pc
+                b1 += w * pc * ex
+                b2 += w * pc * ey
+        if not (s00 > 0.0):
+            out_p[a] = 0.0
+            continue
+        # cofactors of the symmetric matrix [[s00,s01,s02],[s01,s11,s12],[s02,s12,s22]]
+        c00 = s11 * s22 - s12 * s12
+        c01 = s02 * s12 - s01 * s22
+        c02 = s01 * s12 - s02 * s11
+        det = s00 * c00 + s01 * c01 + s02 * c02
+        diag = s00 * s11 * s22
+        if diag > 0.0 and det > LS_DET_TOL * diag:
+            out_p[a] = (c00 * b0 + c01 * b1 + c02 * b2) / det
+        else:
+            out_p[a] = b0 / s00
+    return skipped
+
+
+# ------------------------------------------------------------------- cell list
+@numba.njit(cache=True)
+def _bin_index(v, v0, cell, nc):
+    """Bin index of coordinate v (m) in [v0, v0 + nc*cell), clamped to [0, nc-1]."""
+    f = (v - v0) / cell
+    if not (f >= 0.0):  # also NaN
+        return 0
+    if f >= nc:
+        return nc - 1
+    return int(f)
+
+
+@numba.njit(cache=True)
+def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
+    """Stable counting sort of particles 0..n-1 into square bins of side ``cell`` (m).
+
+    Bins cover [x0, x0+ncx*cell) x [y0, y0+ncy*cell); bin k = iy*ncx + ix; particles
+    outside are clamped into the edge bins. On return the particles of bin k are
+    cell_order[cell_start[k]:cell_start[k+1]] in increasing index order
+    (cell_start: int64, length ncx*ncy+1; cell_order: int64, length >= n).
+    Returns the number of particles that were clamped.
+    """
+    nb = ncx * ncy
+    fill = np.zeros(nb, dtype=np.int64)
+    for k in range(nb + 1):
+        cell_start[k] = 0
+    clamped = 0
+    for a in range(n):
+        fx = (x[a] - x0) / cell
+        fy = (y[a] - y0) / cell
+        if not (fx >= 0.0 and fx < ncx and fy >= 0.0 and fy < ncy):
+            clamped += 1
+        k = _bin_index(y[a], y0, cell, ncy) * ncx + _bin_index(x[a], x0, cell, ncx)
+        cell_start[k + 1] += 1
+    for k in range(nb):
+        cell_start[k + 1] += cell_start[k]
+        fill[k] = cell_start[k]
+    for a in range(n):
+        k = _bin_index(y[a], y0, cell, ncy) * ncx + _bin_index(x[a], x0, cell, ncx)
+        cell_order[fill[k]] = a
+        fill[k] += 1
+    return clamped
+
+
+# ------------------------------------------------------- SPH pressure gradient
+@numba.njit(cache=True)
+def _image_sum(a, mx, cx, my, cy, real, x, y, p, vol, r2max, hs, cell, x0, y0,
+               ncx, ncy, cell_start, cell_order, rho0, gx, gy):
+    """Sum over the images b' = (mx*x_b + cx, my*y_b + cy) of all particles b within
+    the radius of particle a (one mirror, or the identity when ``real``).
+
+    The map is an involution, so |x_a - x_b'| = |x_a' - x_b| with x_a' the image of a:
+    the cell list is searched around x_a'. Returns (sum_x, sum_y, min_r) with sums in
+    Pa/m and min_r (m) the smallest distance found (only meaningful when ``real``).
+    """
+    xa = x[a]
+    ya = y[a]
+    pa = p[a]
+    qx = mx * xa + cx
+    qy = my * ya + cy
+    ix = _bin_index(qx, x0, cell, ncx)
+    iy = _bin_index(qy, y0, cell, ncy)
+    sx = 0.0
+    sy = 0.0
+    rmin = np.inf
+    for jy in range(max(iy - 1, 0), min(iy + 2, ncy)):
+        for jx in range(max(ix - 1, 0), min(ix + 2, ncx)):
+            k = jy * ncx + jx
+            for m in range(cell_start[k], cell_start[k + 1]):
+                b = cell_order[m]
+                if real and b == a:
+                    continue
+                xb = mx * x[b] + cx
+                yb = my * y[b] + cy
+                dx = xa - xb
+                dy = ya - yb
+                rr = dx * dx + dy * dy
+                if rr >= r2max:
+                    continue
+                r = math.sqrt(rr)
+                if r < rmin:
+                    rmin = r
+                if r == 0.0:
+                    continue
+                pb = p[b] + rho0 * (gx * (xb - x[b]) + gy * (yb - y[b]))
+                f = (pa + pb) * quintic_dwdr(r, hs) * vol[b] / r
+                sx += f * dx
+                sy += f * dy
+    return sx, sy, rmin
+
+
+@numba.njit(cache=True)
+def sph_pressure_gradient(x, y, p, vol, n_own, n_all, radius, cell, x0, y0, ncx, ncy,
+                          cell_start, cell_order, walls, lx, ly, rho0, gx, gy,
+                          out_gx, out_gy):
+    """SPH pressure gradient (Pa/m), METHOD.md eq. 7, for the owned particles.
+
+    <grad p>_a = sum_b (p_a + p_b) dW/dr(r_ab, radius/3) (x_a - x_b)/r_ab V_b over
+    b != a within ``radius`` (m): owned 0..n_own-1 and ghosts n_own..n_all-1, all in
+    the cell list (bin side ``cell`` >= radius, see build_cell_list). p absolute (Pa),
+    vol V_b (m^2). walls (int64[4]: left, right, bottom, top; 1 = wall) at x = 0, lx,
+    y = 0, ly (m): each wall within the radius of a adds the mirror images b' of all
+    particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0 in
+    kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
+    Writes out_gx[a], out_gy[a] for a < n_own. Returns the smallest distance (m)
+    between an owned particle and a real neighbour (inf if none).
+    """
+    if cell < radius:
+        raise ValueError("sph_pressure_gradient: cell list bin smaller than the radius")
+    hs = radius / 3.0
+    r2max = radius * radius
+    dmin = np.inf
+    for a in range(n_own):
+        sx, sy, rmin = _image_sum(a, 1.0, 0.0, 1.0, 0.0, True, x, y, p, vol, r2max, hs,
+                                  cell, x0, y0, ncx, ncy, cell_start, cell_order,
+                                  rho0, gx, gy)
+        if rmin < dmin:
+            dmin = rmin
+        # images: per axis 0 = none, 1 = low wall (x=0 / y=0), 2 = high wall (lx / ly);
+        # every combination of reachable walls, one reflection per axis at most
+        # (corners give the doubly reflected images)
+        for kx in range(3):
+            if kx == 1 and not (walls[0] != 0 and x[a] < radius):
+                continue
+            if kx == 2 and not (walls[1] != 0 and lx - x[a] < radius):
+                continue
+            mx = 1.0 if kx == 0 else -1.0
+            cx = 2.0 * lx if kx == 2 else 0.0
+            for ky in range(3):
+                if kx == 0 and ky == 0:
+                    continue
+                if ky == 1 and not (walls[2] != 0 and y[a] < radius):
+                    continue
+                if ky == 2 and not (walls[3] != 0 and ly - y[a] < radius):
+                    continue
+                my = 1.0 if ky == 0 else -1.0
+                cy = 2.0 * ly if ky == 2 else 0.0
+                tx, ty, _ = _image_sum(a, mx, cx, my, cy, False, x, y, p, vol, r2max,
+                                       hs, cell, x0, y0, ncx, ncy, cell_start,
+                                       cell_order, rho0, gx, gy)
+                sx += tx
+                sy += ty
+        out_gx[a] = sx
+        out_gy[a] = sy
+    return dmin
+
+
+# ------------------------------------------------------ lattice normalisation
+@numba.njit(cache=True)
+def lattice_gradient_factor(spacing, radius):
+    """1 / B_xx of the kernel gradient on the uniform square lattice of the particles.
+
+    B_xx = -sum_b dW/dr(r_b) x_b^2 / r_b * s^2 over the lattice points b != 0 within the
+    radius; it is 1 for exact quadrature (about 0.988 at R = 2.4 s). Multiplying eq. 7
+    by this factor makes it exact for linear pressure fields on the reference lattice,
+    so still water on the initial lattice feels exactly its hydrostatic gradient.
+    """
+    hs = radius / 3.0
+    m = int(math.ceil(radius / spacing)) + 1
+    bxx = 0.0
+    for j in range(-m, m + 1):
+        for i in range(-m, m + 1):
+            if i == 0 and j == 0:
+                continue
+            xb = i * spacing
+            yb = j * spacing
+            r = math.sqrt(xb * xb + yb * yb)
+            if r >= radius:
+                continue
+            bxx -= quintic_dwdr(r, hs) * xb * xb / r * spacing * spacing
+    return 1.0 / bxx

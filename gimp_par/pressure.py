@@ -1,0 +1,221 @@
+"""The pressure projection: the variational Poisson system on the cell DMDA, KSP + GAMG.
+
+The matrix pattern (5-point, only neighbours that exist) is built once; each step
+refreshes its values and the right-hand side from the face densities and intermediate
+velocities (kernels/poisson.py), solves with CG + GAMG under the options prefix
+`pressure_`, and projects the face velocities. The previous pressure is the initial
+guess. Case-file PETSc options go under the prefix; the command line wins over them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from gimp_par.errors import SimulationError
+from gimp_par.grid import Grid
+from gimp_par.kernels import poisson
+
+PREFIX = "pressure_"
+DEFAULT_OPTIONS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"))
+
+
+@dataclass
+class SolveStats:
+    """What one pressure solve did."""
+
+    iterations: int
+    residual: float
+    reason: int
+
+
+_pushed: set[str] = set()
+
+
+def push_options(case_options: tuple[tuple[str, str], ...]) -> None:
+    """Put the defaults and the case's options under the `pressure_` prefix.
+
+    Options given on the command line win over the case file, which wins over the
+    defaults. Options this function pushed for an earlier case are replaced.
+    """
+    opts = PETSc.Options()
+    for name in _pushed:
+        opts.delValue(name)
+    from_cli = {n for n in opts.getAll() if n.startswith(PREFIX)}
+    _pushed.clear()
+    merged = dict(DEFAULT_OPTIONS)
+    merged.update(dict(case_options))
+    for key, value in merged.items():
+        name = PREFIX + key
+        if name not in from_cli:
+            opts.setValue(name, value)
+            _pushed.add(name)
+
+
+class PressureSolver:
+    """Assembles and solves `sum_f k_f (p_c - p_nb) = rhs` on the owned cells of `grid`."""
+
+    def __init__(self, grid: Grid, rho0: float) -> None:
+        self.grid = grid
+        self.rho0 = rho0
+        cda = grid.cda
+        self.A = cda.createMat()
+        self.b = cda.createGlobalVec()
+        self.x = cda.createGlobalVec()
+        self.x_local = cda.createLocalVec()
+        self.x.zeroEntries()
+        rows, cols = self._coo_pattern()
+        self.A.setPreallocationCOO(rows, cols)
+        self.values = np.zeros(cols.size)
+        closed = bool(np.all(grid.wall_flags == 1))
+        self.nullspace = None
+        if closed:
+            self.nullspace = PETSc.NullSpace().create(constant=True, comm=self.A.getComm())
+            self.A.setNullSpace(self.nullspace)
+        self.ksp = PETSc.KSP().create(comm=self.A.getComm())
+        self.ksp.setOptionsPrefix(PREFIX)
+        self.ksp.setOperators(self.A)
+        self.ksp.setInitialGuessNonzero(True)
+        self.ksp.setFromOptions()
+        self.faces = np.zeros((*grid.ghost_nodes.shape, poisson.N_FACE_FIELDS))
+
+    def _coo_pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """Global row and column indices (S, W, C, E, N order) of the owned rows' entries.
+
+        Set once with MatSetPreallocationCOO; each step only the values are refreshed.
+        """
+        g = self.grid
+        c = g.owned_cells
+        gc = g.cell_ghost
+        gnx = gc.i1 - gc.i0
+        lgmap = g.cda.getLGMap()
+        rows: list[int] = []
+        cols: list[int] = []
+        for j in range(c.j0, c.j1):
+            for i in range(c.i0, c.i1):
+                row = []
+                if j > 0:
+                    row.append((i, j - 1))
+                if i > 0:
+                    row.append((i - 1, j))
+                row.append((i, j))
+                if i < g.nxc - 1:
+                    row.append((i + 1, j))
+                if j < g.nyc - 1:
+                    row.append((i, j + 1))
+                cols.extend((jj - gc.j0) * gnx + (ii - gc.i0) for ii, jj in row)
+                rows.extend([(j - gc.j0) * gnx + (i - gc.i0)] * len(row))
+        grow = lgmap.apply(np.asarray(rows, dtype=PETSc.IntType))
+        gcol = lgmap.apply(np.asarray(cols, dtype=PETSc.IntType))
+        return np.asarray(grow, dtype=PETSc.IntType), np.asarray(gcol, dtype=PETSc.IntType)
+
+    def compute_faces(
+        self,
+        acc: np.ndarray,
+        prev: np.ndarray,
+        dt: float,
+        gravity: tuple[float, float],
+        air_mass: float,
+        nu: float,
+        noslip: np.ndarray,
+    ) -> np.ndarray:
+        """Face densities and velocities v^n, v* on the whole local ghosted region."""
+        g = self.grid
+        gi0, gj0 = g.origin
+        poisson.face_velocities(
+            acc,
+            prev,
+            gi0,
+            gj0,
+            g.nxc,
+            g.nyc,
+            g.h,
+            air_mass,
+            dt,
+            gravity[0],
+            gravity[1],
+            nu,
+            g.wall_flags,
+            noslip,
+            self.faces,
+        )
+        return self.faces
+
+    def assemble(self, dt: float) -> None:
+        """Refresh matrix values and right-hand side from `self.faces`."""
+        g = self.grid
+        gi0, gj0 = g.origin
+        c = g.owned_cells
+        rhs = self.b.getArray()
+        poisson.assemble(
+            self.faces,
+            gi0,
+            gj0,
+            c.i0,
+            c.i1,
+            c.j0,
+            c.j1,
+            g.nxc,
+            g.nyc,
+            g.h,
+            dt,
+            self.rho0,
+            g.wall_flags,
+            self.values,
+            rhs,
+        )
+        self.A.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
+        if self.nullspace is not None:
+            self.nullspace.remove(self.b)
+
+    def solve(self) -> SolveStats:
+        """Solve for the cell pressures (Pa) in `self.x`; raises SimulationError on divergence."""
+        self.ksp.setOperators(self.A)
+        self.ksp.solve(self.b, self.x)
+        reason = int(self.ksp.getConvergedReason())
+        stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(), reason)
+        if reason < 0:
+            raise SimulationError(
+                "ksp_diverged",
+                f"pressure KSP did not converge (reason {reason}, {stats.iterations} "
+                f"iterations, residual {stats.residual:.3e})",
+            )
+        return stats
+
+    def project(self, acc: np.ndarray, dt: float) -> None:
+        """Projected face velocities and pressures into the owned part of `grid.state_global`."""
+        g = self.grid
+        g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
+        pc = g.cell_ghost
+        pres = self.x_local.getArray(readonly=True).reshape(pc.shape)
+        gi0, gj0 = g.origin
+        n = g.owned_nodes
+        state = g.owned_view(g.state_global, 8)
+        poisson.project(
+            self.faces,
+            acc,
+            gi0,
+            gj0,
+            pres,
+            pc.i0,
+            pc.j0,
+            n.i0,
+            n.i1,
+            n.j0,
+            n.j1,
+            g.nxc,
+            g.nyc,
+            g.h,
+            dt,
+            g.wall_flags,
+            state,
+        )
+
+    def destroy(self) -> None:
+        """Free PETSc objects (collective)."""
+        for obj in (self.ksp, self.A, self.b, self.x, self.x_local):
+            obj.destroy()
+        if self.nullspace is not None:
+            self.nullspace.destroy()

@@ -1,0 +1,359 @@
+"""Build a run from a validated case and drive the time loop with scheduled handlers.
+
+The loop is `while t < end: dt = choose_dt(); step(dt); handlers`. Handlers run on a
+simulated-time schedule (time series, snapshots) or a wall-clock one (progress). Every
+step ends with one small all-reduce (fastest particle, health counters), so a failure
+detected on any rank stops every rank at the same step with the same message.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from gimp_par import diagnostics as diag
+from gimp_par.case import Case
+from gimp_par.errors import SimulationError
+from gimp_par.grid import N_STATE_FIELDS, Grid, ghost_width_for
+from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
+from gimp_par.kernels.poisson import max_divergence
+from gimp_par.particles import BlockSeed, Exchanger, Particles, seed_blocks
+from gimp_par.pressure import PressureSolver, SolveStats, push_options
+from gimp_par.step import Physics, Stepper
+
+WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
+
+
+def log(comm: MPI.Comm, msg: str) -> None:
+    """A progress/info line on rank 0 only (stderr, flushed)."""
+    if comm.Get_rank() == 0:
+        print(msg, file=sys.stderr, flush=True)
+
+
+@dataclass
+class LoopState:
+    """Where the run is: time (s), step count, next handler times."""
+
+    t: float = 0.0
+    step: int = 0
+    next_timeseries: float = 0.0
+    next_snapshot: float = 0.0
+    snapshot_index: int = 0
+    last_stats: SolveStats | None = None
+    ksp_its_since_row: list[int] = field(default_factory=list)
+    min_distance: float = math.inf
+    removed: int = 0
+    max_speed: float = 0.0
+    max_div: float = 0.0
+
+
+class Simulation:
+    """One run of a case on the ranks of `comm` (collective construction)."""
+
+    def __init__(self, case: Case, comm: MPI.Comm, output: object | None = None) -> None:
+        self.case, self.comm, self.output = case, comm, output
+        h = case.grid.cell_size
+        s = case.particles.spacing
+        walls = case.tank.walls
+        sides = (walls.left, walls.right, walls.bottom, walls.top)
+        wall_flags = tuple(WALL_CODES[w] for w in sides)
+        sph_radius = case.method.sph_radius * s
+        self.grid = Grid(
+            comm, case.nx_cells, case.ny_cells, h, wall_flags, ghost_width_for(h, sph_radius)
+        )
+        blocks = [BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v) for b in case.fluid.blocks]
+        self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
+        self.exchanger = Exchanger(self.grid)
+        push_options(case.pressure.petsc_options)
+        self.solver = PressureSolver(self.grid, case.fluid.density)
+        rho0 = case.fluid.density
+        self.physics = Physics(
+            rho0=rho0,
+            gravity=tuple(case.physics.gravity),
+            nu=case.fluid.viscosity / rho0,
+            spacing=s,
+            alpha=case.method.alpha,
+            beta=case.method.beta,
+            sph_radius=sph_radius,
+            air_density_ratio=case.method.air_density_ratio,
+            wall_beta_width=case.method.wall_beta_width * h,
+            noslip=tuple(1 if w == "no-slip" else 0 for w in sides),
+        )
+        self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
+        self.loop = LoopState()
+        self.sort_particles()
+        self._g_abs = math.hypot(*case.physics.gravity)
+
+    # -- set-up facts -----------------------------------------------------------------
+    def modelled_terms(self) -> tuple[list[str], list[str]]:
+        """What this run computes and what it leaves out (printed at start)."""
+        c, ph = self.case, self.physics
+        on, off = ["uGIMP P2G/G2P", "variational pressure projection (CG+GAMG)"], []
+        (on if c.has_gravity else off).append("gravity")
+        (on if ph.has_viscosity else off).append("viscosity")
+        (on if ph.has_sph else off).append("SPH pressure-gradient correction")
+        return on, off
+
+    def sort_particles(self) -> None:
+        """Order the particles by cell (stable): memory locality for the transfers."""
+        p, g = self.parts, self.grid
+        key = np.empty(p.n, np.int64)
+        sort_key(p.x, p.y, p.n, g.h, g.nxc, key)
+        p.permute(np.argsort(key, kind="stable"))
+
+    # -- time step control -------------------------------------------------------------
+    def choose_dt(self) -> float:
+        """Fixed dt, or CFL: dt = cfl h / (max|v| + sqrt(|g| h)), capped by dt_max."""
+        tc = self.case.time
+        remaining = tc.end - self.loop.t
+        if tc.dt is not None:
+            dt = tc.dt
+        else:
+            h = self.grid.h
+            dt = tc.cfl * h / (self.loop.max_speed + math.sqrt(self._g_abs * h) + 1e-300)
+            dt = min(dt, tc.dt_max, self.case.viscous_dt_limit)
+            if dt < tc.dt_min:
+                raise SimulationError(
+                    "dt_too_small",
+                    f"CFL step {dt:.3e} s fell below time.dt_min = {tc.dt_min:.3e} s "
+                    f"(fastest particle {self.loop.max_speed:.3e} m/s)",
+                )
+        # land exactly on the end time without a sliver step
+        if dt >= remaining * (1 - 1e-12) or remaining - dt < 1e-6 * dt:
+            dt = remaining
+        return dt
+
+    def check_health(self, lost: int, bad: int, removed: int) -> None:
+        """One all-reduce per step: fastest particle and failure counters (collective)."""
+        p = self.parts
+        local = np.zeros(4)
+        if p.n:
+            vmax = float(np.sqrt(np.max(p.u * p.u + p.v * p.v)))
+            finite = math.isfinite(vmax) and bool(np.isfinite(p.x).all() and np.isfinite(p.y).all())
+            local[0] = vmax if finite else 0.0
+            local[1] = 0.0 if finite else 1.0
+        local[2] = lost
+        local[3] = bad
+        glob = np.empty(4)
+        self.comm.Allreduce(local, glob, op=MPI.MAX)
+        self.loop.max_speed = glob[0]
+        if glob[1] > 0:
+            raise SimulationError(
+                "non_finite", f"non-finite particle state at step {self.loop.step}"
+            )
+        if glob[2] > 0:
+            raise SimulationError(
+                "particles_escaped",
+                f"particles moved beyond the neighbouring subdomain in one step at step "
+                f"{self.loop.step}: reduce the time step or use fewer ranks",
+            )
+        if glob[3] > 0:
+            raise SimulationError(
+                "ghost_width", f"a transfer reached beyond the ghost layer at step {self.loop.step}"
+            )
+
+    # -- diagnostics ------------------------------------------------------------------
+    def diagnostics_row(self, wall_elapsed: float) -> dict[str, float | int]:
+        """One time-series row (collective)."""
+        c, g, p, lp = self.case, self.grid, self.parts, self.loop
+        comm = self.comm
+        front, height = diag.front_and_height(comm, p.x, p.y, g.h, 0.5 * c.particles.spacing)
+        ke, pe, mass = diag.energies(comm, p.mass, p.x, p.y, p.u, p.v, c.physics.gravity)
+        state = g.local_view(g.state_local, N_STATE_FIELDS)
+        oc = g.owned_cells
+        owned = (oc.i0, oc.i1, oc.j0, oc.j1)
+        spread, n_int = diag.mass_spread(
+            comm, state, g.origin, owned, g.nxc, g.nyc, c.fluid.density * g.h**2, g.wall_flags
+        )
+        md = comm.allreduce(lp.min_distance, op=MPI.MIN)
+        mdiv = comm.allreduce(lp.max_div, op=MPI.MAX)
+        n_tot = comm.allreduce(p.n, op=MPI.SUM)
+        removed = comm.allreduce(lp.removed, op=MPI.SUM)
+        its = lp.ksp_its_since_row or [0]
+        row: dict[str, float | int] = {
+            "time": lp.t,
+            "dt": self._last_dt,
+            "step": lp.step,
+            "front": front,
+            "height": height,
+            "kinetic_energy": ke,
+            "potential_energy": pe,
+            "mass": mass,
+            "particles": n_tot,
+            "removed": removed,
+            "ksp_its": lp.last_stats.iterations if lp.last_stats else 0,
+            "ksp_its_max": max(its),
+            "ksp_its_mean": float(np.mean(its)),
+            "ksp_residual": lp.last_stats.residual if lp.last_stats else 0.0,
+            "div_max": mdiv,
+            "mass_spread": spread,
+            "interior_cells": n_int,
+            "min_distance": md if math.isfinite(md) else float("nan"),
+            "max_speed": lp.max_speed,
+            "wall_time": wall_elapsed,
+        }
+        if c.probes:
+            probes = [(pr.name, pr.x, pr.y) for pr in c.probes]
+            vals = diag.probe_pressures(comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc)
+            row.update({f"p_{k}": v for k, v in vals.items()})
+        lp.ksp_its_since_row = []
+        return row
+
+    def snapshot_data(self) -> tuple[dict[str, np.ndarray], dict[str, tuple]]:
+        """Local particle arrays and owned grid blocks for a snapshot."""
+        p, g = self.parts, self.grid
+        parts = {
+            "gid": p.gid.copy(),
+            "x": p.x.copy(),
+            "y": p.y.copy(),
+            "u": p.u.copy(),
+            "v": p.v.copy(),
+            "p": p.p.copy(),
+            "rank": np.full(p.n, self.comm.Get_rank(), np.int32),
+        }
+        state = g.local_view(g.state_local, N_STATE_FIELDS)
+        acc = g.local_view(g.p2g_local, 5)
+        oc = g.owned_cells
+        gi0, gj0 = g.origin
+        cs = (slice(oc.j0 - gj0, oc.j1 - gj0), slice(oc.i0 - gi0, oc.i1 - gi0))
+        csp = (slice(oc.j0 - gj0, oc.j1 - gj0), slice(oc.i0 + 1 - gi0, oc.i1 + 1 - gi0))
+        csn = (slice(oc.j0 + 1 - gj0, oc.j1 + 1 - gj0), slice(oc.i0 - gi0, oc.i1 - gi0))
+        u_c = 0.5 * (state[cs + (S_UNEW,)] + state[csp + (S_UNEW,)])
+        v_c = 0.5 * (state[cs + (S_VNEW,)] + state[csn + (S_VNEW,)])
+        origin = (oc.i0, oc.j0)
+        grid = {
+            "mass": (np.ascontiguousarray(acc[cs + (F_MC,)]), origin),
+            "pressure": (np.ascontiguousarray(state[cs + (S_P,)]), origin),
+            "u": (np.ascontiguousarray(u_c), origin),
+            "v": (np.ascontiguousarray(v_c), origin),
+        }
+        on = g.owned_nodes
+        nyf = slice(on.j0 - gj0, min(on.j1, g.nyc) - gj0)
+        nxf = slice(on.i0 - gi0, on.i1 - gi0)
+        grid["u_face"] = (
+            np.ascontiguousarray(state[nyf, nxf, S_UNEW]),
+            (on.i0, on.j0),
+            (g.nyc, g.nxc + 1),
+        )
+        grid["mass_u_face"] = (
+            np.ascontiguousarray(acc[nyf, nxf, F_MU]),
+            (on.i0, on.j0),
+            (g.nyc, g.nxc + 1),
+        )
+        nxv = slice(on.i0 - gi0, min(on.i1, g.nxc) - gi0)
+        nyv = slice(on.j0 - gj0, on.j1 - gj0)
+        grid["v_face"] = (
+            np.ascontiguousarray(state[nyv, nxv, S_VNEW]),
+            (on.i0, on.j0),
+            (g.nyc + 1, g.nxc),
+        )
+        grid["mass_v_face"] = (
+            np.ascontiguousarray(acc[nyv, nxv, F_MV]),
+            (on.i0, on.j0),
+            (g.nyc + 1, g.nxc),
+        )
+        return parts, grid
+
+    # -- the loop ---------------------------------------------------------------------
+    def run(self, max_steps: int | None = None, progress: bool = True) -> LoopState:
+        """Advance to time.end (or max_steps); returns the final loop state. Collective."""
+        c, lp, comm = self.case, self.loop, self.comm
+        out = self.output
+        t_start = time.perf_counter()
+        next_progress = t_start + c.output.progress_interval if progress else math.inf
+        self._last_dt = 0.0
+        ts_dt = c.output.timeseries_interval
+        snap_dt = c.output.interval
+        # t = 0: the initial state (P2G only, no pressure yet)
+        self.stepper.transfer_to_grid()
+        self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
+        last_progress_step, last_progress_wall = 0, t_start
+        while lp.t < c.time.end * (1 - 1e-12):
+            if max_steps is not None and lp.step >= max_steps:
+                break
+            dt = self.choose_dt()
+            res = self.stepper.step(dt)
+            lp.t += dt
+            lp.step += 1
+            self._last_dt = dt
+            lp.last_stats = res.solve
+            lp.ksp_its_since_row.append(res.solve.iterations)
+            lp.min_distance = res.min_distance
+            lp.removed += res.removed
+            self.check_health(res.lost, res.out_of_array, res.removed)
+            if lp.step % 50 == 0:
+                self.sort_particles()
+            self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
+            now = time.perf_counter()
+            if now >= next_progress:
+                rate = (lp.step - last_progress_step) / max(now - last_progress_wall, 1e-9)
+                left = (c.time.end - lp.t) / max(dt, 1e-300) / max(rate, 1e-9)
+                log(
+                    comm,
+                    f"t = {lp.t:.4f} / {c.time.end:g} s  dt = {dt:.3e} s  step {lp.step}  "
+                    f"{rate:.1f} steps/s  ~{_fmt_seconds(left)} left  "
+                    f"(KSP {res.solve.iterations} its)",
+                )
+                next_progress = now + c.output.progress_interval
+                last_progress_step, last_progress_wall = lp.step, now
+        return lp
+
+    def _record(self, out: object | None, wall: float, ts_dt: float, snap_dt: float) -> None:
+        """Run the simulated-time handlers that are due (collective)."""
+        lp = self.loop
+        eps = 1e-9 * max(self.case.time.end, 1.0)
+        at_end = lp.t >= self.case.time.end * (1 - 1e-12)
+        if lp.t >= lp.next_timeseries - eps or at_end:
+            g = self.grid
+            state = g.local_view(g.state_local, N_STATE_FIELDS)
+            oc = g.owned_cells
+            gi0, gj0 = g.origin
+            lp.max_div = (
+                max_divergence(state, gi0, gj0, oc.i0, oc.i1, oc.j0, oc.j1, g.h) if lp.step else 0.0
+            )
+            row = self.diagnostics_row(wall)
+            self.last_row = row
+            if out is not None:
+                out.append_timeseries(row)
+            while lp.next_timeseries <= lp.t + eps:
+                lp.next_timeseries += ts_dt
+        if out is not None and snap_dt > 0 and (lp.t >= lp.next_snapshot - eps or at_end):
+            parts, grid = self.snapshot_data()
+            out.write_snapshot(lp.snapshot_index, lp.t, lp.step, parts, grid)
+            lp.snapshot_index += 1
+            while lp.next_snapshot <= lp.t + eps:
+                lp.next_snapshot += snap_dt
+
+    def phase_times(self) -> dict[str, float]:
+        """Wall time per phase (s), the maximum over ranks."""
+        names = sorted(self.stepper.timers.seconds)  # the same phases run on every rank
+        vals = np.array([self.stepper.timers.seconds.get(k, 0.0) for k in names])
+        self.comm.Allreduce(MPI.IN_PLACE, vals, op=MPI.MAX)
+        return dict(zip(names, vals.tolist(), strict=True))
+
+    def destroy(self) -> None:
+        """Free PETSc objects (collective)."""
+        self.solver.destroy()
+        self.grid.destroy()
+
+
+def _fmt_seconds(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(s)
+    if s >= 3600:
+        return f"{s // 3600}h{(s % 3600) // 60:02d}m"
+    if s >= 60:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s}s"
+
+
+def run_dir_default(case: Case) -> Path:
+    """Default output directory: runs/<case name>."""
+    return Path("runs") / case.name

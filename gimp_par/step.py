@@ -1,0 +1,294 @@
+"""One time step of the uGIMP incompressible solver, in the order of METHOD.md.
+
+1. P2G (S*): mass and momentum onto the staggered faces and cell centres, reverse
+   scatter-add of ghost contributions, ghost fill.
+2. Face velocities v^n (the light phase keeps its velocity: air memory) and the
+   intermediate velocity v* = v^n + dt g (+ dt nu lap v^n when viscosity is modelled).
+3. The variational pressure solve and the projection v^{n+1} = v* - dt/rho G p.
+4. G2P (bilinear uGIMP S, renormalised over faces with mass or a prescribed velocity):
+   v_MPM = alpha v_FLIP + (1 - alpha) v_PIC.
+5. SPH pressure gradient (when beta < 1): least-squares particle pressure, ghost
+   particles, <grad p>_a = sum_b (p_a + p_b) grad W_ab V_b, v_SPH = v^n + dt (g - <grad p>/rho).
+6. v = beta_a v_MPM + (1 - beta_a) v_SPH, with beta_a raised to 1 near walls.
+7. x += dt v, kept inside the tank (walls) or removed (open sides); migration.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gimp_par.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
+from gimp_par.kernels import gimp, sph
+from gimp_par.kernels.motion import advance_particles, blend_velocities
+from gimp_par.particles import Exchanger, Particles
+from gimp_par.pressure import PressureSolver, SolveStats
+
+
+@dataclass(frozen=True)
+class Physics:
+    """What the step needs to know about the scene, in SI units."""
+
+    rho0: float
+    gravity: tuple[float, float]
+    nu: float  # kinematic viscosity (m^2/s), 0 = not modelled
+    spacing: float
+    alpha: float
+    beta: float
+    sph_radius: float  # m
+    air_density_ratio: float
+    wall_beta_width: float  # m
+    noslip: tuple[int, int, int, int]
+
+    @property
+    def has_sph(self) -> bool:
+        """The SPH pressure-gradient correction is computed only when beta < 1."""
+        return self.beta < 1.0
+
+    @property
+    def has_viscosity(self) -> bool:
+        return self.nu > 0.0
+
+
+@dataclass
+class Timers:
+    """Accumulated wall time per phase (s)."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+
+    def add(self, phase: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        self.seconds[phase] += t1 - t0
+        return t1
+
+
+@dataclass
+class StepResult:
+    """Per-rank facts about one step (reduced over ranks by the caller)."""
+
+    solve: SolveStats
+    min_distance: float
+    out_of_array: int
+    lost: int
+    removed: int
+
+
+class Stepper:
+    """Advances the particles of one rank by one step (collective over the grid's ranks)."""
+
+    def __init__(
+        self,
+        grid: Grid,
+        parts: Particles,
+        exchanger: Exchanger,
+        solver: PressureSolver,
+        physics: Physics,
+    ) -> None:
+        self.grid, self.parts, self.exchanger, self.solver = grid, parts, exchanger, solver
+        self.phys = physics
+        self.timers = Timers()
+        self.half_width = 0.5 * physics.spacing
+        self._work: dict[str, np.ndarray] = {}
+        g = grid
+        # SPH cell list covering the ghosted region plus the radius
+        r = physics.sph_radius
+        self.bin = max(r, g.h)
+        gx0, gx1 = g.ghost_nodes.i0 * g.h - r, g.ghost_nodes.i1 * g.h + r
+        gy0, gy1 = g.ghost_nodes.j0 * g.h - r, g.ghost_nodes.j1 * g.h + r
+        self.bin_origin = (gx0, gy0)
+        self.nbins = (math.ceil((gx1 - gx0) / self.bin), math.ceil((gy1 - gy0) / self.bin))
+        self.cell_start = np.zeros(self.nbins[0] * self.nbins[1] + 1, np.int64)
+        self.air_mass = physics.air_density_ratio * physics.rho0 * g.h * g.h
+        self.noslip = np.asarray(physics.noslip, np.int64)
+        self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
+        self.light_ref = light_phase_reference(g, physics.gravity)
+        # state of the previous step starts at rest
+        g.local_view(g.state_local, N_STATE_FIELDS)[...] = 0.0
+
+    def work(self, name: str, n: int, dtype: type = np.float64) -> np.ndarray:
+        """A reusable per-particle scratch array of length n (grows, never shrinks)."""
+        a = self._work.get(name)
+        if a is None or a.size < n:
+            a = np.zeros(max(n, 16) * 5 // 4, dtype)
+            self._work[name] = a
+        return a[:n]
+
+    def transfer_to_grid(self) -> tuple[np.ndarray, int]:
+        """P2G into the ghosted local array, reverse scatter-add, ghost fill."""
+        g, p = self.grid, self.parts
+        acc = g.local_view(g.p2g_local, N_P2G_FIELDS)
+        acc[...] = 0.0
+        gi0, gj0 = g.origin
+        bad = gimp.p2g(
+            p.x, p.y, p.u, p.v, p.mass, p.n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, acc
+        )
+        g.reverse_scatter_add()
+        return g.local_view(g.p2g_local, N_P2G_FIELDS), int(bad)
+
+    def step(self, dt: float) -> StepResult:
+        """Advance by dt (s). Collective."""
+        g, p, ph, T = self.grid, self.parts, self.phys, self.timers
+        t0 = time.perf_counter()
+        acc, bad = self.transfer_to_grid()
+        t0 = T.add("p2g", t0)
+
+        prev = g.local_view(g.state_local, N_STATE_FIELDS)
+        self.solver.compute_faces(
+            acc,
+            prev,
+            dt,
+            ph.gravity,
+            self.air_mass,
+            ph.nu if ph.has_viscosity else 0.0,
+            self.noslip,
+        )
+        self.solver.assemble(dt)
+        t0 = T.add("assembly", t0)
+        stats = self.solver.solve()
+        t0 = T.add("solve", t0)
+        self.solver.project(acc, dt)
+        g.fill_state_ghosts()
+        state = g.local_view(g.state_local, N_STATE_FIELDS)
+        t0 = T.add("projection", t0)
+
+        n = p.n
+        gi0, gj0 = g.origin
+        u_mpm, v_mpm = self.work("u_mpm", n), self.work("v_mpm", n)
+        bad += gimp.g2p(
+            p.x,
+            p.y,
+            p.u,
+            p.v,
+            n,
+            g.h,
+            self.half_width,
+            gi0,
+            gj0,
+            g.nxc,
+            g.nyc,
+            state,
+            ph.alpha,
+            u_mpm,
+            v_mpm,
+        )
+        t0 = T.add("g2p", t0)
+
+        min_dist = math.inf
+        gxa, gya = self.work("gx", n), self.work("gy", n)
+        if ph.has_sph:
+            bad += sph.ls_pressure(
+                p.x, p.y, n, g.h, ph.sph_radius, gi0, gj0, g.nxc, g.nyc, state, p.p
+            )
+            if self.light_ref is not None:
+                # gauge: 0 at the free surface (docs/method.md section 6)
+                eps_rho = ph.air_density_ratio * ph.rho0
+                gx_, gy_ = ph.gravity
+                p.p[:] -= eps_rho * (self.light_ref + gx_ * p.x + gy_ * p.y)
+            t0 = T.add("sph", t0)
+            allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
+            t0 = T.add("ghosts", t0)
+            n_all = allp["x"].size
+            order = self.work("order", n_all, np.int64)
+            sph.build_cell_list(
+                allp["x"],
+                allp["y"],
+                n_all,
+                self.bin,
+                self.bin_origin[0],
+                self.bin_origin[1],
+                self.nbins[0],
+                self.nbins[1],
+                self.cell_start,
+                order,
+            )
+            lx, ly = g.length
+            min_dist = sph.sph_pressure_gradient(
+                allp["x"],
+                allp["y"],
+                allp["p"],
+                allp["vol"],
+                n,
+                n_all,
+                ph.sph_radius,
+                self.bin,
+                self.bin_origin[0],
+                self.bin_origin[1],
+                self.nbins[0],
+                self.nbins[1],
+                self.cell_start,
+                order,
+                g.wall_flags,
+                lx,
+                ly,
+                ph.rho0,
+                ph.gravity[0],
+                ph.gravity[1],
+                gxa,
+                gya,
+            )
+            gxa *= self.grad_factor
+            gya *= self.grad_factor
+            t0 = T.add("sph", t0)
+        else:
+            gxa[:] = 0.0
+            gya[:] = 0.0
+
+        lx, ly = g.length
+        blend_velocities(
+            p.u,
+            p.v,
+            p.mass,
+            p.vol,
+            p.x,
+            p.y,
+            u_mpm,
+            v_mpm,
+            gxa,
+            gya,
+            n,
+            dt,
+            ph.gravity[0],
+            ph.gravity[1],
+            ph.beta if ph.has_sph else 1.0,
+            self.half_width,
+            ph.wall_beta_width,
+            g.wall_flags,
+            self.noslip,
+            lx,
+            ly,
+        )
+        keep = self.work("keep", n, np.bool_)
+        removed = advance_particles(
+            p.x, p.y, p.u, p.v, n, dt, self.half_width, g.wall_flags, lx, ly, keep
+        )
+        if removed:
+            p.keep(keep.copy())
+        t0 = T.add("update", t0)
+        lost = self.exchanger.migrate(p)
+        T.add("migration", t0)
+        return StepResult(stats, min_dist, bad, lost, removed)
+
+
+def light_phase_reference(grid: Grid, gravity: tuple[float, float]) -> float | None:
+    """Potential -g.x (m^2/s^2) of the highest point of the open sides; None if closed.
+
+    The light phase's hydrostatic pressure at x is eps rho0 (ref + g.x), zero there.
+    """
+    lx, ly = grid.length
+    corners = {
+        0: [(0.0, 0.0), (0.0, ly)],
+        1: [(lx, 0.0), (lx, ly)],
+        2: [(0.0, 0.0), (lx, 0.0)],
+        3: [(0.0, ly), (lx, ly)],
+    }
+    pot = [
+        -(gravity[0] * cx + gravity[1] * cy)
+        for side, pts in corners.items()
+        if grid.wall_flags[side] == 0
+        for cx, cy in pts
+    ]
+    return max(pot) if pot else None

@@ -1,0 +1,77 @@
+#!/usr/bin/env bash
+# One-command, idempotent set-up of the gimp_par stack on Debian 12 / Python 3.11.
+#
+#   system: MPICH, OpenBLAS, parallel HDF5 (apt, only what is missing)
+#   venv:   .venv (override with GIMP_PAR_VENV), with numpy, numba, mpi4py and h5py
+#           built against MPICH, PETSc + petsc4py built from source, and gimp_par itself
+#
+# A second run finds everything in place and takes seconds; pip's wheel cache makes a
+# re-install on the same machine fast too. Versions come from scripts/constraints.txt.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+venv=${GIMP_PAR_VENV:-$root/.venv}
+constraints=$root/scripts/constraints.txt
+log() { printf '[bootstrap] %s\n' "$*" >&2; }
+
+# 1. system packages ----------------------------------------------------------------
+apt_pkgs=(build-essential pkg-config mpich libmpich-dev libopenblas-dev libhdf5-mpich-dev)
+missing=()
+for p in "${apt_pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  log "installing system packages: ${missing[*]}"
+  sudo_cmd=(); [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)
+  "${sudo_cmd[@]}" apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# 2. virtual environment -------------------------------------------------------------
+if [ ! -x "$venv/bin/python" ]; then
+  log "creating virtual environment $venv"
+  python3 -m venv "$venv"
+fi
+py=$venv/bin/python
+pipi() { PIP_FIND_LINKS= "$py" -m pip install -q --disable-pip-version-check -c "$constraints" "$@"; }
+
+have() { "$py" - "$@" <<'PY' 2>/dev/null
+import importlib, sys
+for name in sys.argv[1:]:
+    importlib.import_module(name)
+PY
+}
+
+if ! have numpy numba cython pkgconfig; then
+  log "installing numpy, numba and build tools"
+  pipi -U pip setuptools wheel packaging
+  pipi numpy numba cython pkgconfig
+fi
+if ! have mpi4py; then
+  log "building mpi4py against MPICH (about 2 min cold)"
+  MPICC=mpicc.mpich CC=mpicc.mpich pipi --no-binary mpi4py mpi4py
+fi
+if ! have petsc; then
+  log "building PETSc from source (about 5 min cold)"
+  PETSC_CONFIGURE_OPTIONS="--with-fc=0 --with-cxx=0 --with-cuda=0 --with-cudac=0 --with-x=0 --with-debugging=0 COPTFLAGS=-O3" \
+    MPICC=mpicc.mpich pipi petsc
+fi
+if ! have petsc4py; then
+  log "building petsc4py (about 5 min cold)"
+  pipi petsc4py
+fi
+if ! "$py" -c 'import h5py, sys; sys.exit(0 if h5py.get_config().mpi else 1)' 2>/dev/null; then
+  log "building parallel h5py against MPICH's HDF5 (about 2 min cold)"
+  HDF5_MPI=ON HDF5_PKGCONFIG_NAME=hdf5-mpich H5PY_SETUP_REQUIRES=0 CC=mpicc.mpich \
+    pipi --no-build-isolation --no-binary h5py h5py
+fi
+if ! have matplotlib pytest ruff hypothesis; then
+  log "installing matplotlib, pytest, ruff, hypothesis"
+  pipi matplotlib pytest ruff hypothesis
+fi
+# gimp_par itself, editable, without touching the pinned stack
+installed_at=$(cd / && "$py" -c 'import gimp_par, os; print(os.path.dirname(os.path.dirname(gimp_par.__file__)))' 2>/dev/null || true)
+if [ "$installed_at" != "$root" ]; then
+  log "installing gimp_par (editable)"
+  "$py" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e "$root"
+fi
+log "ready: $venv"
