@@ -105,6 +105,7 @@ class Stepper:
         self.air_mass = physics.air_density_ratio * physics.rho0 * g.h * g.h
         self.noslip = np.asarray(physics.noslip, np.int64)
         self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
+        self.clip_negative = True
         self.light_ref = light_phase_reference(g, physics.gravity)
         # state of the previous step starts at rest
         g.local_view(g.state_local, N_STATE_FIELDS)[...] = 0.0
@@ -192,6 +193,10 @@ class Stepper:
             allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
             t0 = T.add("ghosts", t0)
             n_all = allp["x"].size
+            if self.clip_negative:
+                # eq. 7 repels only with positive pressure; negative pressure would attract
+                # particles (tensile instability), so it enters the SPH term as 0
+                np.maximum(allp["p"], 0.0, out=allp["p"])
             order = self.work("order", n_all, np.int64)
             sph.build_cell_list(
                 allp["x"],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gimp_par  # noqa: F401  (first: sets one BLAS thread per rank before numpy loads)
 import gc
 from pathlib import Path
 
