@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import gimp_par  # noqa: F401  (first: sets one BLAS thread per rank before numpy loads)
 import gc
 from pathlib import Path
 
 import pytest
 from mpi4py import MPI
+
+import gimp_par  # noqa: F401  (first: sets one BLAS thread per rank before numpy loads)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
