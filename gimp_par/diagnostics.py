@@ -2,10 +2,11 @@
 
 Definitions (docs/method.md):
 - surge front: among particles whose centre is within two cells of the floor, sort by x
-  and walk from the left wall while consecutive particles are less than `gap` (two cells)
+  and walk from the leftmost one while consecutive particles are less than three cells
   apart; the front is the last one reached plus the particle half-width. Spray that has
   broken away from the bulk does not count.
-- residual height: the same walk upwards among particles within one cell of the left wall.
+- residual height: the same walk upwards from the lowest particle within one cell of the
+  left wall.
 - clustering: the spread (std/mean) of the cell-centre P2G mass over interior cells,
   i.e. cells more than two cells from any cell with less than 5% of a full cell's mass
   and from an open side; and the smallest distance between two particles.
@@ -20,13 +21,9 @@ from mpi4py import MPI
 from gimp_par.kernels.gimp import S_MC, S_P
 
 
-def connected_extent(values: np.ndarray, start: float, gap: float) -> float:
-    """Largest value reached from `start` through sorted values with steps < gap (m)."""
-    if values.size == 0:
-        return start
+def connected_extent(values: np.ndarray, gap: float) -> float:
+    """Largest value reached from the smallest through sorted values with steps < gap (m)."""
     s = np.sort(values)
-    if s[0] - start >= gap:
-        return start
     breaks = np.flatnonzero(np.diff(s) >= gap)
     return float(s[breaks[0]] if breaks.size else s[-1])
 
@@ -43,8 +40,8 @@ def front_and_height(
     if comm.Get_rank() == 0:
         bx = np.concatenate(all_x)
         cy = np.concatenate(all_y)
-        out[0] = connected_extent(bx, 0.0, 2.0 * h) + half_width if bx.size else 0.0
-        out[1] = connected_extent(cy, 0.0, 2.0 * h) + half_width if cy.size else 0.0
+        out[0] = connected_extent(bx, 3.0 * h) + half_width if bx.size else 0.0
+        out[1] = connected_extent(cy, 3.0 * h) + half_width if cy.size else 0.0
     comm.Bcast(out, root=0)
     return float(out[0]), float(out[1])
 

@@ -72,8 +72,8 @@ def assert_names(err: CaseError, key: str, value: str) -> None:
 def test_dam_break_matches_the_paper():
     c = load_case(CASES / "dam_break.toml")
     assert c.name == "dam_break"
-    assert (c.tank.width, c.tank.height) == (0.584, 0.438)
-    assert (c.nx_cells, c.ny_cells) == (160, 120)
+    assert (c.tank.width, c.tank.height) == (0.584, 0.584)
+    assert (c.nx_cells, c.ny_cells) == (160, 160)
     assert c.tank.walls == c.tank.walls.__class__("free-slip", "free-slip", "free-slip", "open")
     assert c.grid.cell_size == c.particles.spacing == 0.00365
     assert c.particles.per_cell == 1

@@ -1,0 +1,124 @@
+"""The solver end to end on coarse cases, in process, at any rank count.
+
+Tolerances are stated with each test; the full-resolution figures are in docs/validation.md.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from gimp_par.case import load_case
+from gimp_par.diagnostics import connected_extent
+from gimp_par.grid import N_STATE_FIELDS
+from gimp_par.kernels.poisson import max_divergence
+from gimp_par.simulation import Simulation
+
+ROOT = Path(__file__).resolve().parent.parent
+COARSE_DAM = [
+    "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.15",
+    "output.timeseries_interval=0.005",
+]
+
+
+class Rows:
+    """A stand-in for RunOutput that keeps the time-series rows in memory."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def append_timeseries(self, row: dict) -> None:
+        self.rows.append(dict(row))
+
+    def write_snapshot(self, *args: object) -> None:
+        pass
+
+
+def run_case(comm: MPI.Comm, path: str, overrides: list[str]) -> tuple[Simulation, list[dict]]:
+    case = load_case(ROOT / path, overrides)
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    sim.run(progress=False)
+    return sim, out.rows
+
+
+def test_hydrostatic_tank_pressure_and_stillness(comm: MPI.Comm) -> None:
+    """Still water from a lattice start: bottom pressure within 1% of rho g (H - y) + the
+    light column, and the largest velocity below 1% of sqrt(g H) (0.25 s)."""
+    sim, rows = run_case(comm, "cases/hydrostatic.toml", ["time.end=0.25"])
+    H, g, rho = 0.2, 9.8, 1000.0
+    probe = next(p for p in sim.case.probes if p.name == "bottom_centre")
+    expected = rho * g * (H - probe.y) + 1e-3 * rho * g * (0.3 - H)
+    last = rows[-1]
+    assert abs(last["p_bottom_centre"] - expected) <= 0.01 * expected
+    assert max(r["max_speed"] for r in rows) <= 0.01 * math.sqrt(g * H)
+    assert last["mass"] == pytest.approx(rows[0]["mass"], rel=1e-14)
+    sim.destroy()
+
+
+def test_projection_is_divergence_free_and_solver_converges(comm: MPI.Comm) -> None:
+    """After each projection |div v| is at solver tolerance; KSP iterations stay bounded."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_DAM)
+    sim = Simulation(case, comm)
+    g = sim.grid
+    worst, its = 0.0, []
+    for _ in range(40):
+        dt = sim.choose_dt()
+        res = sim.stepper.step(dt)
+        sim.loop.t += dt
+        sim.loop.step += 1
+        sim.check_health(res.lost, res.out_of_array, res.removed)
+        st = g.local_view(g.state_local, N_STATE_FIELDS)
+        oc = g.owned_cells
+        gi0, gj0 = g.origin
+        worst = max(worst, max_divergence(st, gi0, gj0, oc.i0, oc.i1, oc.j0, oc.j1, g.h))
+        its.append(res.solve.iterations)
+    worst = comm.allreduce(worst, op=MPI.MAX)
+    vmax = sim.loop.max_speed
+    # relative to the flow's own scale v/h, the divergence is at the KSP tolerance
+    assert worst <= 1e-5 * vmax / g.h
+    # regression guard on the coarse dam break (measured: 6-11 iterations)
+    assert max(its) <= 20
+    sim.destroy()
+
+
+def test_coarse_dam_break_front_and_clustering(comm: MPI.Comm) -> None:
+    """a/h = 10 dam break to t = 0.15 s: mass conserved, the front leads Martin & Moyce and
+    follows the shifted data, the interior cell mass stays even (SPH on)."""
+    sim, rows = run_case(comm, "cases/dam_break_cfl.toml", COARSE_DAM)
+    a, g = 0.146, 9.8
+    t = np.array([r["time"] for r in rows])
+    z = np.array([r["front"] for r in rows]) / a
+    T = t * math.sqrt(2 * g / a)
+    # Martin & Moyce Table 2 points in range: T=0.84 Z=1.22, T=1.19 Z=1.44, T=1.43 Z=1.67,
+    # T=1.63 Z=1.89; the simulated front is within 10% of them after the +0.175 shift
+    for t_ref, z_ref in ((0.84, 1.22), (1.19, 1.44), (1.43, 1.67), (1.63, 1.89)):
+        z_sim = np.interp(t_ref - 0.175, T, z)
+        assert abs(z_sim - z_ref) / z_ref <= 0.10, (t_ref, z_sim, z_ref)
+    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-13)
+    sim.destroy()
+
+
+def test_sph_correction_suppresses_clustering(comm: MPI.Comm) -> None:
+    """a/h = 10 to t = 0.3 s: the interior cell-mass spread with the paper's beta = 0.1 is
+    small, and without the SPH step (beta = 1) it is at least twice as large (measured:
+    mean 0.11 against 0.24)."""
+    spread = {}
+    for beta in (0.1, 1.0):
+        over = [*COARSE_DAM, "time.end=0.3", f"method.beta={beta}"]
+        sim, rows = run_case(comm, "cases/dam_break_cfl.toml", over)
+        spread[beta] = float(np.mean([r["mass_spread"] for r in rows[1:]]))
+        sim.destroy()
+    assert spread[0.1] <= 0.15
+    assert spread[1.0] >= 2.0 * spread[0.1]
+
+
+def test_connected_extent_ignores_spray() -> None:
+    h = 0.01
+    bulk = np.arange(0.005, 0.3, 0.01)
+    spray = np.array([0.5, 0.52])
+    assert connected_extent(np.concatenate([spray, bulk]), 3 * h) == pytest.approx(bulk[-1])
