@@ -122,3 +122,62 @@ def test_connected_extent_ignores_spray() -> None:
     bulk = np.arange(0.005, 0.3, 0.01)
     spray = np.array([0.5, 0.52])
     assert connected_extent(np.concatenate([spray, bulk]), 3 * h) == pytest.approx(bulk[-1])
+
+
+SHEAR_CASE = """
+name = "shear"
+[tank]
+width = 0.2
+height = 0.2
+[tank.walls]
+left = "free-slip"
+right = "free-slip"
+bottom = "free-slip"
+top = "free-slip"
+[grid]
+cell_size = 0.01
+[fluid]
+viscosity = {mu}
+[[fluid.blocks]]
+x = [0.0, 0.2]
+y = [0.0, 0.1]
+velocity = [-0.1, 0.0]
+[[fluid.blocks]]
+x = [0.0, 0.2]
+y = [0.1, 0.2]
+velocity = [0.1, 0.0]
+[physics]
+gravity = [0.0, 0.0]
+[method]
+alpha = 1.0
+beta = 1.0
+[time]
+end = 0.2
+dt = 1e-3
+[output]
+interval = 0.0
+timeseries_interval = 0.05
+"""
+
+
+def test_closed_tank_and_viscosity_only_when_modelled(comm: MPI.Comm, tmp_path: Path) -> None:
+    """A closed, full tank (constant null space) with a shear layer, no gravity. The first
+    projection removes the part that would cross the side walls (about half the energy);
+    after that, without viscosity the kinetic energy stays within 5% over 0.2 s
+    (measured 2.5%), with mu = 10 Pa s it decays (the layer diffuses over
+    sqrt(nu t) = 4.5 cm; measured to 35%); the viscous term is computed only then."""
+    from gimp_par.case import parse_case
+
+    ke = {}
+    for mu in (0.0, 10.0):
+        case = parse_case(SHEAR_CASE.format(mu=mu))
+        out = Rows()
+        sim = Simulation(case, comm, out)
+        on, off = sim.modelled_terms()
+        assert ("viscosity" in on) == (mu > 0) and ("viscosity" in off) == (mu == 0)
+        sim.run(progress=False)
+        ke[mu] = [r["kinetic_energy"] for r in out.rows]
+        assert all(np.isfinite(ke[mu]))
+        sim.destroy()
+    assert ke[0.0][-1] >= 0.95 * ke[0.0][1]
+    assert ke[10.0][-1] <= 0.6 * ke[10.0][1]
