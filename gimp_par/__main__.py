@@ -84,7 +84,7 @@ def _git_revision() -> str:
         return "unknown"
 
 
-def provenance(argv: list[str], nranks: int) -> dict[str, str | int]:
+def provenance(argv: list[str], nranks: int, overrides: list[str]) -> dict[str, str | int]:
     """Software versions, git revision, rank count, command line, PETSc options."""
     import h5py
     import mpi4py
@@ -108,6 +108,7 @@ def provenance(argv: list[str], nranks: int) -> dict[str, str | int]:
         "h5py": h5py.__version__,
         "ranks": nranks,
         "command": " ".join(argv),
+        "overrides": json.dumps(list(overrides)),
         "petsc_options": json.dumps({k: str(v) for k, v in sorted(opts.items())}),
         "host": platform.node(),
     }
@@ -154,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     except CaseError as e:
         return fail(str(e), EXIT_BAD_INPUT)
 
-    from gimp_par.output import RunOutput, prepare_run_dir
+    from gimp_par.output import TIMING_FILE, RunOutput, prepare_run_dir
     from gimp_par.simulation import Simulation, log, run_dir_default
 
     out_dir = args.out if args.out is not None else run_dir_default(case)
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(e), EXIT_BAD_INPUT)
 
     nranks = comm.Get_size()
-    prov = provenance(argv, nranks)
+    prov = provenance(argv, nranks, args.overrides)
     t0 = time.perf_counter()
     sim = Simulation(case, comm)
     out = RunOutput(
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     out.finish("completed", f"{lp.step} steps in {wall:.2f} s")
     if rank == 0:
         summary = {"steps": lp.step, "time": lp.t, "wall_s": wall, "phases_s": phases}
-        (run_dir / "timing.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (run_dir / TIMING_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     log(comm, f"done: t = {lp.t:.6g} s in {lp.step} steps, {wall:.2f} s wall")
     log(
         comm,

@@ -52,6 +52,7 @@ SNAPSHOT_DIR = "snapshots"
 CASE_FILE = "case.toml"
 RUN_FILE = "run.json"
 TIMESERIES_FILE = "timeseries.csv"
+TIMING_FILE = "timing.json"  # written by __main__ at the end of a run
 XDMF_FILE = "gimp_par.xdmf"
 
 _T = TypeVar("_T")
@@ -111,7 +112,13 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 def _is_own_output(run_dir: Path, p: Path) -> bool:
     if p.parent == run_dir:
-        return p.name in (CASE_FILE, RUN_FILE, TIMESERIES_FILE, XDMF_FILE) or p.name in (
+        return p.name in (
+            CASE_FILE,
+            RUN_FILE,
+            TIMESERIES_FILE,
+            XDMF_FILE,
+            TIMING_FILE,
+        ) or p.name in (
             RUN_FILE + ".tmp",
             XDMF_FILE + ".tmp",
         )

@@ -61,9 +61,14 @@ class Geometry:
     g: float
 
 
-def geometry_from_case(case_text: str) -> Geometry:
-    """The dam-break geometry of a run: its first fluid block against the left wall."""
-    data = tomllib.loads(case_text)
+def geometry_from_case(case_text: str, overrides: list[str] | None = None) -> Geometry:
+    """The dam-break geometry of a run: its first fluid block against the left wall.
+
+    `overrides` are the run's `--set` values (run.json), applied to the case text.
+    """
+    from gimp_par.case import apply_overrides
+
+    data = apply_overrides(tomllib.loads(case_text), overrides or [])
     block = data["fluid"]["blocks"][0]
     a = float(block["x"][1] - block["x"][0])
     hgt = float(block["y"][1] - block["y"][0])
@@ -112,10 +117,20 @@ def height_errors(
     return err, int(use.sum())
 
 
+def run_geometry(run_dir: Path) -> Geometry:
+    """The geometry of a finished run, with the overrides it was run with."""
+    overrides: list[str] = []
+    run_json = run_dir / "run.json"
+    if run_json.is_file():
+        prov = json.loads(run_json.read_text()).get("provenance", {})
+        overrides = json.loads(prov.get("overrides", "[]"))
+    return geometry_from_case((run_dir / "case.toml").read_text(), overrides)
+
+
 def evaluate(run_dir: Path) -> dict[str, float]:
     """All error figures of a run (fractions, not percent)."""
     ts = read_timeseries(run_dir / "timeseries.csv")
-    geo = geometry_from_case((run_dir / "case.toml").read_text())
+    geo = run_geometry(run_dir)
     t, front, height = ts["time"], ts["front"], ts["height"]
     mm_f, mm_h, ko = load_reference(MM_FRONT), load_reference(MM_HEIGHT), load_reference(KO_FRONT)
     out: dict[str, float] = {}
@@ -238,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     report = args.report or run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
     errs = evaluate(run_dir)
-    geo = geometry_from_case((run_dir / "case.toml").read_text())
+    geo = run_geometry(run_dir)
     plots = [] if args.no_plots else _plots(run_dir, report, geo)
     gates = {
         "front_mm_shifted": (errs["front_mm_shifted"], FRONT_TOLERANCE),

@@ -137,3 +137,26 @@ def test_one_and_two_ranks_agree(tmp_path: Path) -> None:
     assert worst_height <= 1e-6
     assert worst_ke <= 1e-6
     assert s1[-1]["step"] == s2[-1]["step"]
+
+
+def test_validation_report_of_a_coarse_run(tmp_path: Path) -> None:
+    """The validation command reads a finished run (with its --set overrides), prints the
+    error figures, and writes report.md, errors.json and the PNG plots."""
+    import json
+
+    from gimp_par import validate
+
+    out = tmp_path / "run"
+    res = run(["cases/dam_break_cfl.toml", "--out", str(out), *COARSE, "--set", "time.end=0.4"])
+    assert res.returncode == 0, res.stderr
+    assert validate.main([str(out)]) == 0
+    errs = json.loads((out / "report" / "errors.json").read_text())
+    for key in ("front_mm_raw", "front_mm_shifted", "front_ko_raw", "height_mm_tau2"):
+        assert 0.0 <= errs[key] < 1.0, (key, errs[key])
+    assert errs["front_points_shifted"] >= 10
+    for png in ("front.png", "height.png", "clustering.png", "pressure.png"):
+        assert (out / "report" / png).stat().st_size > 10_000
+    # the geometry comes from the run's overrides (the coarse cell size is not geometry,
+    # but a changed column width must be honoured)
+    geo = validate.run_geometry(out)
+    assert geo.a == pytest.approx(0.146) and geo.n2 == pytest.approx(2.0)
