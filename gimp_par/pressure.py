@@ -29,6 +29,7 @@ class SolveStats:
     iterations: int
     residual: float
     reason: int
+    fallback: bool = False
 
 
 _pushed: set[str] = set()
@@ -66,6 +67,9 @@ class PressureSolver:
         self.x = cda.createGlobalVec()
         self.x_local = cda.createLocalVec()
         self.x.zeroEntries()
+        self.x_guess = self.x.duplicate()
+        self._fallback_ksp: PETSc.KSP | None = None
+        self.fallbacks = 0
         rows, cols = self._coo_pattern()
         self.A.setPreallocationCOO(rows, cols)
         self.values = np.zeros(cols.size)
@@ -171,18 +175,57 @@ class PressureSolver:
             self.nullspace.remove(self.b)
 
     def solve(self) -> SolveStats:
-        """Solve for the cell pressures (Pa) in `self.x`; raises SimulationError on divergence."""
+        """Solve for the cell pressures (Pa) in `self.x`; raises SimulationError on divergence.
+
+        If CG + GAMG fails (seen once in 40,000 steps: GAMG's Chebyshev smoother made the
+        preconditioner indefinite, reason -8), the step is solved again from the same
+        initial guess with CG + block-Jacobi/ICC(0) (prefix `pressure_fallback_`), which is
+        always SPD: slower, but it keeps a long run alive. Only if that fails too does the
+        run stop.
+        """
+        self.x.copy(self.x_guess)
         self.ksp.setOperators(self.A)
         self.ksp.solve(self.b, self.x)
         reason = int(self.ksp.getConvergedReason())
         stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(), reason)
+        if reason >= 0:
+            return stats
+        first = stats
+        fb = self._fallback()
+        self.x_guess.copy(self.x)
+        fb.setOperators(self.A)
+        fb.solve(self.b, self.x)
+        reason = int(fb.getConvergedReason())
+        stats = SolveStats(
+            first.iterations + fb.getIterationNumber(), fb.getResidualNorm(), reason, True
+        )
+        self.fallbacks += 1
         if reason < 0:
             raise SimulationError(
                 "ksp_diverged",
-                f"pressure KSP did not converge (reason {reason}, {stats.iterations} "
-                f"iterations, residual {stats.residual:.3e})",
+                f"pressure KSP did not converge (reason {first.reason}, {first.iterations} "
+                f"iterations, residual {first.residual:.3e}; fallback CG+ICC: reason "
+                f"{reason}, {fb.getIterationNumber()} iterations, residual {stats.residual:.3e})",
             )
         return stats
+
+    def _fallback(self) -> PETSc.KSP:
+        """The robust fallback KSP (created on first use)."""
+        if self._fallback_ksp is None:
+            ksp = PETSc.KSP().create(comm=self.A.getComm())
+            ksp.setOptionsPrefix(PREFIX + "fallback_")
+            ksp.setType(PETSc.KSP.Type.CG)
+            ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
+            rtol, atol, _, _ = self.ksp.getTolerances()
+            ksp.setTolerances(rtol=rtol, atol=atol, max_it=20000)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setOperators(self.A)
+            ksp.setFromOptions()
+            ksp.setUp()
+            for sub in ksp.getPC().getBJacobiSubKSP():
+                sub.getPC().setType(PETSc.PC.Type.ICC)
+            self._fallback_ksp = ksp
+        return self._fallback_ksp
 
     def project(self, acc: np.ndarray, dt: float) -> None:
         """Projected face velocities and pressures into the owned part of `grid.state_global`."""
@@ -215,7 +258,9 @@ class PressureSolver:
 
     def destroy(self) -> None:
         """Free PETSc objects (collective)."""
-        for obj in (self.ksp, self.A, self.b, self.x, self.x_local):
+        for obj in (self.ksp, self.A, self.b, self.x, self.x_local, self.x_guess):
             obj.destroy()
+        if self._fallback_ksp is not None:
+            self._fallback_ksp.destroy()
         if self.nullspace is not None:
             self.nullspace.destroy()

@@ -191,6 +191,7 @@ class Simulation:
             "ksp_its_max": max(its),
             "ksp_its_mean": float(np.mean(its)),
             "ksp_residual": lp.last_stats.residual if lp.last_stats else 0.0,
+            "ksp_fallbacks": self.solver.fallbacks,
             "div_max": mdiv,
             "mass_spread": spread,
             "interior_cells": n_int,
@@ -285,10 +286,16 @@ class Simulation:
             lp.last_stats = res.solve
             lp.ksp_its_since_row.append(res.solve.iterations)
             lp.min_distance = res.min_distance
+            if res.solve.fallback:
+                log(comm, f"warning: step {lp.step}: CG+GAMG failed; solved with the CG+ICC "
+                          f"fallback ({res.solve.iterations} iterations)")
             lp.removed += res.removed
+            t0 = time.perf_counter()
             self.check_health(res.lost, res.out_of_array, res.removed)
+            t0 = self.stepper.timers.add("health", t0)
             if lp.step % 50 == 0:
                 self.sort_particles()
+                self.stepper.timers.add("sort", t0)
             self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
             now = time.perf_counter()
             if now >= next_progress:
@@ -309,6 +316,8 @@ class Simulation:
         lp = self.loop
         eps = 1e-9 * max(self.case.time.end, 1.0)
         at_end = lp.t >= self.case.time.end * (1 - 1e-12)
+        timers = self.stepper.timers
+        t0 = time.perf_counter()
         if lp.t >= lp.next_timeseries - eps or at_end:
             g = self.grid
             state = g.local_view(g.state_local, N_STATE_FIELDS)
@@ -323,9 +332,15 @@ class Simulation:
                 out.append_timeseries(row)
             while lp.next_timeseries <= lp.t + eps:
                 lp.next_timeseries += ts_dt
+            t0 = timers.add("diagnostics", t0)
         if out is not None and snap_dt > 0 and (lp.t >= lp.next_snapshot - eps or at_end):
             parts, grid = self.snapshot_data()
+            if not self.case.output.particles:
+                parts = {}
+            if not self.case.output.grid:
+                grid = {}
             out.write_snapshot(lp.snapshot_index, lp.t, lp.step, parts, grid)
+            timers.add("output", t0)
             lp.snapshot_index += 1
             while lp.next_snapshot <= lp.t + eps:
                 lp.next_snapshot += snap_dt

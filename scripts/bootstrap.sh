@@ -74,4 +74,4 @@ if [ "$installed_at" != "$root" ]; then
   log "installing gimp_par (editable)"
   "$py" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e "$root"
 fi
-log "ready: $venv"
+log "ready: $venv (${SECONDS}s)"

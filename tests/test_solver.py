@@ -181,3 +181,22 @@ def test_closed_tank_and_viscosity_only_when_modelled(comm: MPI.Comm, tmp_path: 
         sim.destroy()
     assert ke[0.0][-1] >= 0.95 * ke[0.0][1]
     assert ke[10.0][-1] <= 0.6 * ke[10.0][1]
+
+
+def test_failed_gamg_solve_falls_back_to_cg_icc(comm: MPI.Comm) -> None:
+    """When CG + GAMG does not converge, the step is solved again with CG + ICC and the
+    run goes on (the fallback is counted); the projected field is still divergence-free."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_DAM)
+    sim = Simulation(case, comm)
+    for _ in range(3):
+        sim.stepper.step(sim.choose_dt())
+    sim.solver.ksp.setTolerances(max_it=1)  # make the main solver fail
+    res = sim.stepper.step(sim.choose_dt())
+    assert res.solve.fallback and res.solve.reason > 0
+    assert sim.solver.fallbacks == 1
+    g = sim.grid
+    st = g.local_view(g.state_local, N_STATE_FIELDS)
+    oc = g.owned_cells
+    div = max_divergence(st, *g.origin, oc.i0, oc.i1, oc.j0, oc.j1, g.h)
+    assert comm.allreduce(div, op=MPI.MAX) <= 1e-5 * max(sim.loop.max_speed, 0.1) / g.h
+    sim.destroy()
