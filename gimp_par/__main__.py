@@ -18,12 +18,19 @@ import time
 import traceback
 from pathlib import Path
 
-from gimp_par.errors import EXIT_BAD_INPUT, EXIT_RUNTIME_FAILURE, CaseError, SimulationError
+from gimp_par.errors import (
+    EXIT_BAD_INPUT,
+    EXIT_RUNTIME_FAILURE,
+    ArgError,
+    CaseError,
+    RaisingArgumentParser,
+    SimulationError,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser (unknown options are PETSc's)."""
-    p = argparse.ArgumentParser(
+    p = RaisingArgumentParser(
         prog="python -m gimp_par",
         description="Run a gimp_par case (uGIMP incompressible free-surface flow).",
         epilog="Any other option goes to PETSc, e.g. -pressure_ksp_monitor.",
@@ -44,14 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
 
-
-class _ArgError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # noqa: D401 - argparse API
-        raise _ArgError(message)
 
 
 def _install_abort_hook() -> None:
@@ -118,14 +117,13 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (collective)."""
     argv = list(sys.argv if argv is None else argv)
     parser = build_parser()
-    parser.__class__ = _Parser
     try:
         args, petsc_args = parser.parse_known_args(argv[1:])
         bad = [a for a in petsc_args if a.startswith("--")]
         if bad:
-            raise _ArgError(f"unrecognized arguments: {' '.join(bad)}")
+            raise ArgError(f"unrecognized arguments: {' '.join(bad)}")
         arg_error = None
-    except _ArgError as e:
+    except ArgError as e:
         arg_error = str(e)
         petsc_args = []
 

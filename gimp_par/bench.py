@@ -28,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from gimp_par.errors import ArgError, RaisingArgumentParser
+
 ROOT = Path(__file__).resolve().parent.parent
 DAM_BREAK_CASE = ROOT / "cases" / "dam_break_cfl.toml"
 COLUMN_WIDTH = 0.146  # m, the dam-break column width a
@@ -101,29 +103,15 @@ class _EventClock:
         }
 
 
-def _advance(sim: Any, steps: int, its: list[int], extra: dict[str, float]) -> int:
+def _advance(sim: Any, steps: int, its: list[int]) -> int:
     """Simulation.run's per-step work without handlers; returns the steps taken. Collective."""
     lp, end = sim.loop, sim.case.time.end
     taken = 0
     for _ in range(steps):
         if lp.t >= end * (1 - 1e-12):
             break
-        dt = sim.choose_dt()
-        res = sim.stepper.step(dt)
-        lp.t += dt
-        lp.step += 1
-        sim._last_dt = dt
-        lp.last_stats = res.solve
-        lp.min_distance = res.min_distance
-        lp.removed += res.removed
+        res = sim.advance()
         its.append(int(res.solve.iterations))
-        t0 = time.perf_counter()
-        sim.check_health(res.lost, res.out_of_array, res.removed)
-        t1 = time.perf_counter()
-        extra["health"] += t1 - t0
-        if lp.step % 50 == 0:
-            sim.sort_particles()
-            extra["sort"] += time.perf_counter() - t1
         taken += 1
     return taken
 
@@ -154,25 +142,24 @@ def run_benchmark(
     sim = Simulation(case, comm, output=None)
     build_s = time.perf_counter() - t_build
     try:
-        extra = {"health": 0.0, "sort": 0.0}
         warm_its: list[int] = []
         t0 = time.perf_counter()
-        warm_done = _advance(sim, warmup, warm_its, extra)
+        warm_done = _advance(sim, warmup, warm_its)
         warm_s = time.perf_counter() - t0
         warm_events = clock.since_reset()
 
         sim.stepper.timers.seconds.clear()
-        extra = {"health": 0.0, "sort": 0.0}
         n0 = comm.allreduce(sim.parts.n, op=MPI.SUM)
         clock.reset()
         its: list[int] = []
         comm.Barrier()
         t0 = time.perf_counter()
-        done = _advance(sim, steps, its, extra)
+        done = _advance(sim, steps, its)
         wall_local = time.perf_counter() - t0
         events = clock.since_reset()
         n1 = comm.allreduce(sim.parts.n, op=MPI.SUM)
         local_phases = dict(sim.stepper.timers.seconds)
+        extra = {k: local_phases.pop(k, 0.0) for k in ("health", "sort")}
         names = list(PHASES) + sorted(k for k in local_phases if k not in PHASES)
         names = comm.bcast(names, root=0)
 
@@ -298,7 +285,7 @@ def format_table(r: dict[str, Any]) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser (unknown single-dash options are PETSc's)."""
-    p = argparse.ArgumentParser(
+    p = RaisingArgumentParser(
         prog="python -m gimp_par.bench",
         description="Time whole gimp_par steps per phase (run under mpiexec).",
         epilog=f"Named cases: {', '.join(NAMED)}. Other options go to PETSc.",
@@ -319,14 +306,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     return p
 
-
-class _ArgError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # noqa: D401 - argparse API
-        raise _ArgError(message)
 
 
 def _init_petsc(petsc_args: list[str]) -> set[str]:
@@ -362,21 +341,20 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    parser.__class__ = _Parser
     arg_error = None
     petsc_args: list[str] = []
     try:
         args, petsc_args = parser.parse_known_args(argv)
         bad = [a for a in petsc_args if a.startswith("--")]
         if bad:
-            raise _ArgError(f"unrecognized arguments: {' '.join(bad)}")
+            raise ArgError(f"unrecognized arguments: {' '.join(bad)}")
         if args.steps < 1:
-            raise _ArgError(f"--steps {args.steps}: must be >= 1")
+            raise ArgError(f"--steps {args.steps}: must be >= 1")
         if args.warmup < 0:
-            raise _ArgError(f"--warmup {args.warmup}: must be >= 0")
+            raise ArgError(f"--warmup {args.warmup}: must be >= 0")
         if args.per_cell is not None and not 1 <= args.per_cell <= 4:
-            raise _ArgError(f"--per-cell {args.per_cell}: must be 1 to 4")
-    except _ArgError as e:
+            raise ArgError(f"--per-cell {args.per_cell}: must be 1 to 4")
+    except ArgError as e:
         arg_error = str(e)
         petsc_args = []
 

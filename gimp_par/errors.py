@@ -7,6 +7,8 @@ that escapes on one rank ends the whole job through `MPI.Abort`, so no rank hang
 
 from __future__ import annotations
 
+import argparse
+
 EXIT_BAD_INPUT = 2
 EXIT_RUNTIME_FAILURE = 3
 
@@ -27,3 +29,14 @@ class SimulationError(RuntimeError):
     def __init__(self, reason: str, message: str) -> None:
         self.reason = reason
         super().__init__(f"{reason}: {message}")
+
+
+class ArgError(Exception):
+    """A command-line error (exit 2), raised instead of argparse's own exit."""
+
+
+class RaisingArgumentParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors raise ArgError, so every MPI rank can exit cleanly."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise ArgError(message)

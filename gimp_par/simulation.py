@@ -25,7 +25,7 @@ from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_ke
 from gimp_par.kernels.poisson import max_divergence
 from gimp_par.particles import BlockSeed, Exchanger, Particles, seed_blocks
 from gimp_par.pressure import PressureSolver, SolveStats, push_options
-from gimp_par.step import Physics, Stepper
+from gimp_par.step import Physics, Stepper, StepResult
 
 WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 
@@ -87,6 +87,7 @@ class Simulation:
         )
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
         self.loop = LoopState()
+        self._last_dt = 0.0
         self.sort_particles()
         self._g_abs = math.hypot(*case.physics.gravity)
 
@@ -278,24 +279,8 @@ class Simulation:
         while lp.t < c.time.end * (1 - 1e-12):
             if max_steps is not None and lp.step >= max_steps:
                 break
-            dt = self.choose_dt()
-            res = self.stepper.step(dt)
-            lp.t += dt
-            lp.step += 1
-            self._last_dt = dt
-            lp.last_stats = res.solve
-            lp.ksp_its_since_row.append(res.solve.iterations)
-            lp.min_distance = res.min_distance
-            if res.solve.fallback:
-                log(comm, f"warning: step {lp.step}: CG+GAMG failed; solved with the CG+ICC "
-                          f"fallback ({res.solve.iterations} iterations)")
-            lp.removed += res.removed
-            t0 = time.perf_counter()
-            self.check_health(res.lost, res.out_of_array, res.removed)
-            t0 = self.stepper.timers.add("health", t0)
-            if lp.step % 50 == 0:
-                self.sort_particles()
-                self.stepper.timers.add("sort", t0)
+            res = self.advance()
+            dt = self._last_dt
             self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
             now = time.perf_counter()
             if now >= next_progress:
@@ -310,6 +295,30 @@ class Simulation:
                 next_progress = now + c.output.progress_interval
                 last_progress_step, last_progress_wall = lp.step, now
         return lp
+
+    def advance(self) -> StepResult:
+        """One step with the chosen dt, the loop bookkeeping, the health all-reduce and the
+        periodic sort by cell (collective); no handlers."""
+        lp = self.loop
+        dt = self.choose_dt()
+        res = self.stepper.step(dt)
+        lp.t += dt
+        lp.step += 1
+        self._last_dt = dt
+        lp.last_stats = res.solve
+        lp.ksp_its_since_row.append(res.solve.iterations)
+        lp.min_distance = res.min_distance
+        lp.removed += res.removed
+        if res.solve.fallback:
+            log(self.comm, f"warning: step {lp.step}: CG+GAMG failed; solved with the CG+ICC "
+                           f"fallback ({res.solve.iterations} iterations)")
+        t0 = time.perf_counter()
+        self.check_health(res.lost, res.out_of_array, res.removed)
+        t0 = self.stepper.timers.add("health", t0)
+        if lp.step % 50 == 0:
+            self.sort_particles()
+            self.stepper.timers.add("sort", t0)
+        return res
 
     def _record(self, out: object | None, wall: float, ts_dt: float, snap_dt: float) -> None:
         """Run the simulated-time handlers that are due (collective)."""
