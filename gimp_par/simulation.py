@@ -28,6 +28,11 @@ from gimp_par.pressure import PressureSolver, SolveStats, push_options
 from gimp_par.step import Physics, Stepper, StepResult
 
 WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
+# A run stops (reason energy_growth) when the total energy KE + PE rises above its initial
+# value by more than this fraction of the energy scale max(|E0|, largest KE so far): no
+# scene has an energy source yet, so growth means a numerical instability (measured: the
+# coarse dam break at CFL 2 gains 6.8%; every stable run loses energy).
+ENERGY_GROWTH_LIMIT = 0.05
 
 
 def log(comm: MPI.Comm, msg: str) -> None:
@@ -51,6 +56,8 @@ class LoopState:
     removed: int = 0
     max_speed: float = 0.0
     max_div: float = 0.0
+    energy0: float | None = None
+    ke_max: float = 0.0
 
 
 class Simulation:
@@ -296,6 +303,23 @@ class Simulation:
                 last_progress_step, last_progress_wall = lp.step, now
         return lp
 
+    def _check_energy(self, row: dict[str, float | int]) -> None:
+        """Stop with energy_growth if KE + PE rose without a source (same on every rank)."""
+        e = float(row["kinetic_energy"]) + float(row["potential_energy"])
+        lp = self.loop
+        if lp.energy0 is None:
+            lp.energy0 = e
+        lp.ke_max = max(lp.ke_max, float(row["kinetic_energy"]))
+        scale = max(abs(lp.energy0), lp.ke_max, 1e-300)
+        if e - lp.energy0 > ENERGY_GROWTH_LIMIT * scale:
+            raise SimulationError(
+                "energy_growth",
+                f"total energy {e:.6g} J/m rose above its initial {lp.energy0:.6g} J/m by "
+                f"{(e - lp.energy0) / scale:.1%} of the energy scale (limit "
+                f"{ENERGY_GROWTH_LIMIT:.0%}) at t = {lp.t:.6g} s: a numerical instability; "
+                "reduce time.cfl or time.dt",
+            )
+
     def advance(self) -> StepResult:
         """One step with the chosen dt, the loop bookkeeping, the health all-reduce and the
         periodic sort by cell (collective); no handlers."""
@@ -337,6 +361,7 @@ class Simulation:
             )
             row = self.diagnostics_row(wall)
             self.last_row = row
+            self._check_energy(row)
             if out is not None:
                 out.append_timeseries(row)
             while lp.next_timeseries <= lp.t + eps:

@@ -1,0 +1,150 @@
+"""Numerical stability at the extremes of the parameters (coarse and short, issue 5).
+
+Each variant of the coarse dam break (a/h = 10, 0.3 s) either stays within the bounds
+asserted here or stops with its documented SimulationError. Bounds: every value finite,
+mass conserved (closed walls, the run-up stays inside the tank), no particle outside the
+tank, total energy KE + PE never above its initial value by more than 1% of the initial
+potential energy (there is no energy source), speeds below the free-fall bound
+`sqrt(2 g H) + |v0|` times 2.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from gimp_par.case import load_case, parse_case
+from gimp_par.errors import SimulationError
+from gimp_par.simulation import Simulation
+
+ROOT = Path(__file__).resolve().parent.parent
+COARSE = [
+    "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3",
+    "output.timeseries_interval=0.01",
+]
+G, H = 9.8, 0.292
+
+
+class Rows:
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    def append_timeseries(self, row: dict) -> None:
+        self.rows.append(dict(row))
+
+    def write_snapshot(self, *args: object) -> None:
+        pass
+
+
+VARIANTS = {
+    "alpha_0": (["method.alpha=0"], 0.0),
+    "alpha_1": (["method.alpha=1"], 0.0),
+    "beta_0": (["method.beta=0"], 0.0),
+    "beta_1": (["method.beta=1"], 0.0),
+    "tiny_dt": (["time.dt=1e-5", "time.end=0.01", "output.timeseries_interval=0.001"], 0.0),
+    "largest_viscosity": (["fluid.viscosity=50", "time.dt_max=1e-3"], 0.0),
+    "thrown_block": (
+        ["fluid.blocks[0].velocity=[20,10]", "tank.walls.top=free-slip"], math.hypot(20, 10)
+    ),
+}
+
+
+def check_bounds(sim: Simulation, rows: list[dict], v0: float) -> None:
+    comm = sim.comm
+    p = sim.parts
+    for r in rows:
+        for k, v in r.items():
+            if k not in ("mass_spread", "min_distance"):
+                assert math.isfinite(v), (k, v)
+    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-12)
+    lx, ly = sim.grid.length
+    inside = bool(np.all((p.x >= 0) & (p.x <= lx) & (p.y >= 0) & (p.y <= ly)))
+    assert comm.allreduce(inside, op=MPI.LAND)
+    e0 = rows[0]["kinetic_energy"] + rows[0]["potential_energy"]
+    pe0 = rows[0]["potential_energy"]
+    worst = max(r["kinetic_energy"] + r["potential_energy"] for r in rows)
+    assert worst <= e0 + 0.01 * pe0
+    vmax = max(r["max_speed"] for r in rows)
+    assert vmax <= 2.0 * (math.sqrt(2 * G * H) + v0)
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_extreme_parameters_stay_bounded(comm: MPI.Comm, name: str) -> None:
+    over, v0 = VARIANTS[name]
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, *over])
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    sim.run(progress=False)
+    check_bounds(sim, out.rows, v0)
+    sim.destroy()
+
+
+def test_cfl_2_stops_with_energy_growth(comm: MPI.Comm) -> None:
+    """CFL 2 is unstable on the coarse dam break: the total energy grows (6.8% measured)
+    and the run stops with the documented energy_growth error, on every rank."""
+    case = load_case(
+        ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=2", "time.dt_max=0.05"]
+    )
+    sim = Simulation(case, comm, Rows())
+    with pytest.raises(SimulationError, match="energy_growth"):
+        sim.run(progress=False)
+    sim.destroy()
+
+
+def test_cfl_1_stays_bounded(comm: MPI.Comm) -> None:
+    case = load_case(
+        ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=1", "time.dt_max=0.05"]
+    )
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    sim.run(progress=False)
+    check_bounds(sim, out.rows, 0.0)
+    sim.destroy()
+
+
+def test_coarsest_resolution(comm: MPI.Comm) -> None:
+    """a/h = 4 (the coarsest the tank allows with 4 cells across the column's width)."""
+    over = ["grid.cell_size=0.0365", "particles.spacing=0.0365"]
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, *over])
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    sim.run(progress=False)
+    check_bounds(sim, out.rows, 0.0)
+    sim.destroy()
+
+
+STILL = """
+name = "still"
+[tank]
+width = 0.2
+height = 0.2
+[grid]
+cell_size = 0.01
+[[fluid.blocks]]
+x = [0.05, 0.15]
+y = [0.05, 0.15]
+[physics]
+gravity = [0.0, 0.0]
+[time]
+end = 0.5
+cfl = 0.5
+[output]
+interval = 0.0
+timeseries_interval = 0.05
+"""
+
+
+def test_zero_gravity_still_water_stays_still(comm: MPI.Comm) -> None:
+    """A floating square of still water without gravity: nothing moves (to round-off)."""
+    case = parse_case(STILL)
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    on, off = sim.modelled_terms()
+    assert "gravity" in off
+    sim.run(progress=False)
+    assert max(r["max_speed"] for r in out.rows) <= 1e-12
+    sim.destroy()
