@@ -21,6 +21,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
+from mpi4py import MPI
 
 from gimp_par.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
 from gimp_par.kernels import gimp, sph
@@ -189,6 +190,11 @@ class Stepper:
                 eps_rho = ph.air_density_ratio * ph.rho0
                 gx_, gy_ = ph.gravity
                 p.p[:] -= eps_rho * (self.light_ref + gx_ * p.x + gy_ * p.y)
+            else:
+                # a closed tank fixes no pressure level (the solve removes the constant):
+                # gauge the smallest particle pressure to 0, as at a free surface
+                local_min = float(p.p.min()) if n else math.inf
+                p.p[:] -= self.grid.comm.allreduce(local_min, op=MPI.MIN)
             t0 = T.add("sph", t0)
             allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
             t0 = T.add("ghosts", t0)

@@ -200,3 +200,22 @@ def test_failed_gamg_solve_falls_back_to_cg_icc(comm: MPI.Comm) -> None:
     div = max_divergence(st, *g.origin, oc.i0, oc.i1, oc.j0, oc.j1, g.h)
     assert comm.allreduce(div, op=MPI.MAX) <= 1e-5 * max(sim.loop.max_speed, 0.1) / g.h
     sim.destroy()
+
+
+def test_closed_full_tank_gauge(comm: MPI.Comm) -> None:
+    """A sealed tank full of water under gravity: the pressure level is free (null space),
+    so the SPH step gauges the smallest particle pressure to 0. Without that gauge the
+    upper half saw a negative (clipped) pressure and moved at 0.16 m/s after 0.2 s; with
+    it the water stays still (measured 7e-7 m/s at 0.4 s)."""
+    from gimp_par.case import parse_case
+
+    text = SHEAR_CASE.format(mu=0.0).replace("velocity = [-0.1, 0.0]", "").replace(
+        "velocity = [0.1, 0.0]", ""
+    )
+    case = parse_case(text, overrides=["physics.gravity=[0,-9.8]", "method.alpha=0.9",
+                                       "method.beta=0.1", "time.end=0.3"])
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    sim.run(progress=False)
+    assert max(r["max_speed"] for r in out.rows) <= 1e-4
+    sim.destroy()
