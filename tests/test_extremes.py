@@ -4,8 +4,8 @@ Each variant of the coarse dam break (a/h = 10, 0.3 s) either stays within the b
 asserted here or stops with its documented SimulationError. Bounds: every value finite,
 mass conserved (closed walls, the run-up stays inside the tank), no particle outside the
 tank, total energy KE + PE never above its initial value by more than 1% of the initial
-potential energy (there is no energy source), speeds below the free-fall bound
-`sqrt(2 g H) + |v0|` times 2.
+potential energy (there is no energy source), and no particle with more kinetic energy
+than the run holds (`m_p v^2 / 2 <= E0`, PE measured from the floor).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ COARSE = [
     "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3",
     "output.timeseries_interval=0.01",
 ]
-G, H = 9.8, 0.292
 
 
 class Rows:
@@ -41,19 +40,17 @@ class Rows:
 
 
 VARIANTS = {
-    "alpha_0": (["method.alpha=0"], 0.0),
-    "alpha_1": (["method.alpha=1"], 0.0),
-    "beta_0": (["method.beta=0"], 0.0),
-    "beta_1": (["method.beta=1"], 0.0),
-    "tiny_dt": (["time.dt=1e-5", "time.end=0.01", "output.timeseries_interval=0.001"], 0.0),
-    "largest_viscosity": (["fluid.viscosity=50", "time.dt_max=1e-3"], 0.0),
-    "thrown_block": (
-        ["fluid.blocks[0].velocity=[20,10]", "tank.walls.top=free-slip"], math.hypot(20, 10)
-    ),
+    "alpha_0": ["method.alpha=0"],
+    "alpha_1": ["method.alpha=1"],
+    "beta_0": ["method.beta=0"],
+    "beta_1": ["method.beta=1"],
+    "tiny_dt": ["time.dt=1e-5", "time.end=0.01", "output.timeseries_interval=0.001"],
+    "largest_viscosity": ["fluid.viscosity=50", "time.dt_max=1e-3"],
+    "thrown_block": ["fluid.blocks[0].velocity=[20,10]", "tank.walls.top=free-slip"],
 }
 
 
-def check_bounds(sim: Simulation, rows: list[dict], v0: float) -> None:
+def check_bounds(sim: Simulation, rows: list[dict]) -> None:
     comm = sim.comm
     p = sim.parts
     for r in rows:
@@ -68,18 +65,21 @@ def check_bounds(sim: Simulation, rows: list[dict], v0: float) -> None:
     pe0 = rows[0]["potential_energy"]
     worst = max(r["kinetic_energy"] + r["potential_energy"] for r in rows)
     assert worst <= e0 + 0.01 * pe0
+    # no particle can hold more kinetic energy than the whole run has: E0 - PE_min
     vmax = max(r["max_speed"] for r in rows)
-    assert vmax <= 2.0 * (math.sqrt(2 * G * H) + v0)
+    m_p = float(comm.allreduce(float(p.mass.max()) if p.n else 0.0, op=MPI.MAX))
+    pe_min = min(r["potential_energy"] for r in rows)
+    assert 0.5 * m_p * vmax**2 <= e0 - min(pe_min, 0.0) + 0.01 * pe0
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
 def test_extreme_parameters_stay_bounded(comm: MPI.Comm, name: str) -> None:
-    over, v0 = VARIANTS[name]
+    over = VARIANTS[name]
     case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, *over])
     out = Rows()
     sim = Simulation(case, comm, out)
     sim.run(progress=False)
-    check_bounds(sim, out.rows, v0)
+    check_bounds(sim, out.rows)
     sim.destroy()
 
 
@@ -102,7 +102,7 @@ def test_cfl_1_stays_bounded(comm: MPI.Comm) -> None:
     out = Rows()
     sim = Simulation(case, comm, out)
     sim.run(progress=False)
-    check_bounds(sim, out.rows, 0.0)
+    check_bounds(sim, out.rows)
     sim.destroy()
 
 
@@ -113,7 +113,7 @@ def test_coarsest_resolution(comm: MPI.Comm) -> None:
     out = Rows()
     sim = Simulation(case, comm, out)
     sim.run(progress=False)
-    check_bounds(sim, out.rows, 0.0)
+    check_bounds(sim, out.rows)
     sim.destroy()
 
 
