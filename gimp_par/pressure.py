@@ -14,12 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
+from gimp_par.case import PETSC_DEFAULTS, PETSC_PREFIX
 from gimp_par.errors import SimulationError
 from gimp_par.grid import Grid
 from gimp_par.kernels import poisson
 
-PREFIX = "pressure_"
-DEFAULT_OPTIONS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"))
+# the case schema documents both (docs/case_schema.md)
+PREFIX = PETSC_PREFIX
+DEFAULT_OPTIONS = PETSC_DEFAULTS
 
 
 @dataclass
