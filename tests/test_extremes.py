@@ -11,32 +11,20 @@ than the run holds (`m_p v^2 / 2 <= E0`, PE measured from the floor).
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT, Rows
 from mpi4py import MPI
 
 from gimp_par.case import load_case, parse_case
 from gimp_par.errors import SimulationError
 from gimp_par.simulation import Simulation
 
-ROOT = Path(__file__).resolve().parent.parent
 COARSE = [
     "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3",
     "output.timeseries_interval=0.01",
 ]
-
-
-class Rows:
-    def __init__(self) -> None:
-        self.rows: list[dict] = []
-
-    def append_timeseries(self, row: dict) -> None:
-        self.rows.append(dict(row))
-
-    def write_snapshot(self, *args: object) -> None:
-        pass
 
 
 VARIANTS = {

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT, Rows, run_case
 from mpi4py import MPI
 
 from gimp_par.case import load_case
@@ -18,32 +19,10 @@ from gimp_par.grid import N_STATE_FIELDS
 from gimp_par.kernels.poisson import max_divergence
 from gimp_par.simulation import Simulation
 
-ROOT = Path(__file__).resolve().parent.parent
 COARSE_DAM = [
     "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.15",
     "output.timeseries_interval=0.005",
 ]
-
-
-class Rows:
-    """A stand-in for RunOutput that keeps the time-series rows in memory."""
-
-    def __init__(self) -> None:
-        self.rows: list[dict] = []
-
-    def append_timeseries(self, row: dict) -> None:
-        self.rows.append(dict(row))
-
-    def write_snapshot(self, *args: object) -> None:
-        pass
-
-
-def run_case(comm: MPI.Comm, path: str, overrides: list[str]) -> tuple[Simulation, list[dict]]:
-    case = load_case(ROOT / path, overrides)
-    out = Rows()
-    sim = Simulation(case, comm, out)
-    sim.run(progress=False)
-    return sim, out.rows
 
 
 def test_hydrostatic_tank_pressure_and_stillness(comm: MPI.Comm) -> None:
