@@ -27,7 +27,8 @@ COARSE_DAM = [
 
 def test_hydrostatic_tank_pressure_and_stillness(comm: MPI.Comm) -> None:
     """Still water from a lattice start: bottom pressure within 1% of rho g (H - y) + the
-    light column, and the largest velocity below 1% of sqrt(g H) (0.25 s)."""
+    light column, and the largest velocity below 1% of sqrt(g H), over 0.25 s only: after
+    about 0.4 s an instability grows to 1.1-1.8% of sqrt(g H) (docs/validation.md, open)."""
     sim, rows = run_case(comm, "cases/hydrostatic.toml", ["time.end=0.25"])
     H, g, rho = 0.2, 9.8, 1000.0
     probe = next(p for p in sim.case.probes if p.name == "bottom_centre")
