@@ -91,6 +91,7 @@ class Simulation:
             air_density_ratio=case.method.air_density_ratio,
             wall_beta_width=case.method.wall_beta_width * h,
             noslip=tuple(1 if w == "no-slip" else 0 for w in sides),
+            sph_velocity_base=case.method.sph_velocity_base,
         )
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
         self.loop = LoopState()

@@ -24,7 +24,7 @@ import numpy as np
 from mpi4py import MPI
 
 from gimp_par.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
-from gimp_par.kernels import gimp, sph
+from gimp_par.kernels import gimp, poisson, sph
 from gimp_par.kernels.motion import advance_particles, blend_velocities
 from gimp_par.particles import Exchanger, Particles
 from gimp_par.pressure import PressureSolver, SolveStats
@@ -44,6 +44,7 @@ class Physics:
     air_density_ratio: float
     wall_beta_width: float  # m
     noslip: tuple[int, int, int, int]
+    sph_velocity_base: str = "particle"  # "particle" or "grid" (docs/method.md section 6)
 
     @property
     def has_sph(self) -> bool:
@@ -107,6 +108,12 @@ class Stepper:
         self.noslip = np.asarray(physics.noslip, np.int64)
         self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
         self.clip_negative = True
+        # the grid-based SPH velocity needs S(v* - v^{n+1}): one more G2P of this array
+        self._inc = (
+            np.zeros((*g.ghost_nodes.shape, N_STATE_FIELDS))
+            if physics.sph_velocity_base == "grid"
+            else None
+        )
         self.light_ref = light_phase_reference(g, physics.gravity)
         # state of the previous step starts at rest
         g.local_view(g.state_local, N_STATE_FIELDS)[...] = 0.0
@@ -249,6 +256,39 @@ class Stepper:
             gya[:] = 0.0
 
         lx, ly = g.length
+        gx_eff, gy_eff = ph.gravity
+        if ph.has_sph and self._inc is not None:
+            # method.sph_velocity_base = "grid": v_SPH starts from the grid's velocity before
+            # its pressure push, v_MPM + S(v* - v^{n+1}) (PIC weights; gravity is in v*)
+            inc = self._inc
+            faces = self.solver.faces
+            inc[..., gimp.S_UOLD] = 0.0
+            inc[..., gimp.S_VOLD] = 0.0
+            inc[..., gimp.S_UNEW] = faces[..., poisson.FA_USTAR] - state[..., gimp.S_UNEW]
+            inc[..., gimp.S_VNEW] = faces[..., poisson.FA_VSTAR] - state[..., gimp.S_VNEW]
+            inc[..., gimp.S_UW] = state[..., gimp.S_UW]
+            inc[..., gimp.S_VW] = state[..., gimp.S_VW]
+            du, dv = self.work("du", n), self.work("dv", n)
+            bad += gimp.g2p(
+                p.x,
+                p.y,
+                p.u,
+                p.v,
+                n,
+                g.h,
+                self.half_width,
+                gi0,
+                gj0,
+                g.nxc,
+                g.nyc,
+                inc,
+                0.0,
+                du,
+                dv,
+            )
+            p.u[:] = u_mpm + du
+            p.v[:] = v_mpm + dv
+            gx_eff = gy_eff = 0.0
         blend_velocities(
             p.u,
             p.v,
@@ -262,8 +302,8 @@ class Stepper:
             gya,
             n,
             dt,
-            ph.gravity[0],
-            ph.gravity[1],
+            gx_eff,
+            gy_eff,
             ph.beta if ph.has_sph else 1.0,
             self.half_width,
             ph.wall_beta_width,
