@@ -117,7 +117,7 @@ class Method:
     sph_radius: float
     air_density_ratio: float
     wall_beta_width: float
-    sph_velocity_base: str = "particle"
+    sph_velocity_base: str = "grid"
 
 
 @dataclass(frozen=True, slots=True)
@@ -496,11 +496,12 @@ SCHEMA: tuple[Table, ...] = (
             check=interval(0.0, 0.1, lo_open=True)),
         Key("wall_beta_width", FLOAT, 1.5, "Width of the band near prescribed-velocity walls "
             "over which `beta` ramps up to 1.", "cells", interval(0.0, 5.0)),
-        Key("sph_velocity_base", STR, "particle", "What the SPH velocity of eq. 8 starts "
-            "from: \"particle\" = v_SPH = v_p^n + dt (g - <grad p>/rho) (METHOD.md's "
-            "proposal); \"grid\" = v_MPM + S(v* - v^{n+1}) - dt <grad p>/rho, the grid's "
-            "velocity before its pressure push (eq. 8 then blends two pressure gradients; "
-            "docs/validation.md measures both).", check=one_of("particle", "grid")),
+        Key("sph_velocity_base", STR, "grid", "What the SPH velocity of eq. 8 starts "
+            "from: \"grid\" = v_MPM + S(v* - v^{n+1}) - dt <grad p>/rho, the grid's "
+            "velocity before its pressure push (eq. 8 then blends two pressure gradients); "
+            "\"particle\" = v_p^n + dt (g - <grad p>/rho) (METHOD.md's proposal). The paper "
+            "gives no formula; docs/validation.md measures both.",
+            check=one_of("particle", "grid")),
     )),
     Table("time", "Duration and time step: give exactly one of `dt` (fixed step) and `cfl` "
           "(adaptive step).", (

@@ -44,7 +44,7 @@ class Physics:
     air_density_ratio: float
     wall_beta_width: float  # m
     noslip: tuple[int, int, int, int]
-    sph_velocity_base: str = "particle"  # "particle" or "grid" (docs/method.md section 6)
+    sph_velocity_base: str = "grid"  # "grid" or "particle" (docs/method.md section 6)
 
     @property
     def has_sph(self) -> bool:

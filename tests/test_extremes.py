@@ -35,7 +35,7 @@ VARIANTS = {
     "tiny_dt": ["time.dt=1e-5", "time.end=0.01", "output.timeseries_interval=0.001"],
     "largest_viscosity": ["fluid.viscosity=50", "time.dt_max=1e-3"],
     "thrown_block": ["fluid.blocks[0].velocity=[20,10]", "tank.walls.top=free-slip"],
-    "sph_velocity_base_grid": ["method.sph_velocity_base=grid"],
+    "sph_velocity_base_particle": ["method.sph_velocity_base=particle"],
 }
 
 
