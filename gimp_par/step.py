@@ -138,6 +138,17 @@ class Stepper:
         g.reverse_scatter_add()
         return g.local_view(g.p2g_local, N_P2G_FIELDS), int(bad)
 
+    def grid_to_particles(
+        self, fields: np.ndarray, alpha: float, out_u: np.ndarray, out_v: np.ndarray
+    ) -> int:
+        """G2P of a ghosted state-layout array onto this rank's particles (eq. 4)."""
+        g, p = self.grid, self.parts
+        gi0, gj0 = g.origin
+        return gimp.g2p(
+            p.x, p.y, p.u, p.v, p.n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, fields,
+            alpha, out_u, out_v,
+        )
+
     def step(self, dt: float) -> StepResult:
         """Advance by dt (s). Collective."""
         g, p, ph, T = self.grid, self.parts, self.phys, self.timers
@@ -167,23 +178,7 @@ class Stepper:
         n = p.n
         gi0, gj0 = g.origin
         u_mpm, v_mpm = self.work("u_mpm", n), self.work("v_mpm", n)
-        bad += gimp.g2p(
-            p.x,
-            p.y,
-            p.u,
-            p.v,
-            n,
-            g.h,
-            self.half_width,
-            gi0,
-            gj0,
-            g.nxc,
-            g.nyc,
-            state,
-            ph.alpha,
-            u_mpm,
-            v_mpm,
-        )
+        bad += self.grid_to_particles(state, ph.alpha, u_mpm, v_mpm)
         t0 = T.add("g2p", t0)
 
         min_dist = math.inf
@@ -269,23 +264,7 @@ class Stepper:
             inc[..., gimp.S_UW] = state[..., gimp.S_UW]
             inc[..., gimp.S_VW] = state[..., gimp.S_VW]
             du, dv = self.work("du", n), self.work("dv", n)
-            bad += gimp.g2p(
-                p.x,
-                p.y,
-                p.u,
-                p.v,
-                n,
-                g.h,
-                self.half_width,
-                gi0,
-                gj0,
-                g.nxc,
-                g.nyc,
-                inc,
-                0.0,
-                du,
-                dv,
-            )
+            bad += self.grid_to_particles(inc, 0.0, du, dv)
             p.u[:] = u_mpm + du
             p.v[:] = v_mpm + dv
             gx_eff = gy_eff = 0.0
