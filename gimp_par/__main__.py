@@ -25,6 +25,7 @@ from gimp_par.errors import (
     CaseError,
     RaisingArgumentParser,
     SimulationError,
+    add_override_option,
 )
 
 
@@ -38,14 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("case", help="case file (TOML), see docs/case_schema.md")
     p.add_argument("--out", type=Path, default=None, help="run directory (default runs/<name>)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a case value, e.g. --set time.end=0.5 (repeatable)",
-    )
+    add_override_option(p)
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty run directory")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gimp_par.errors import ArgError, RaisingArgumentParser
+from gimp_par.errors import ArgError, RaisingArgumentParser, add_override_option
 
 ROOT = Path(__file__).resolve().parent.parent
 DAM_BREAK_CASE = ROOT / "cases" / "dam_break_cfl.toml"
@@ -296,14 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=5, help="warm-up steps (default 5)")
     p.add_argument("--per-cell", type=int, default=None, help="K x K particles per cell")
     p.add_argument("--json", type=Path, default=None, help="write the results here (rank 0)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a case value (repeatable)",
-    )
+    add_override_option(p)
     return p
 
 

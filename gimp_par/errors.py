@@ -40,3 +40,15 @@ class RaisingArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         raise ArgError(message)
+
+
+def add_override_option(parser: argparse.ArgumentParser) -> None:
+    """The repeatable `--set SECTION.KEY=VALUE` case override (gimp_par.case.apply_overrides)."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a case value, e.g. --set time.end=0.5 (repeatable)",
+    )

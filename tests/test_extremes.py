@@ -61,15 +61,19 @@ def check_bounds(sim: Simulation, rows: list[dict]) -> None:
     assert 0.5 * m_p * vmax**2 <= e0 - min(pe_min, 0.0) + 0.01 * pe0
 
 
-@pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_extreme_parameters_stay_bounded(comm: MPI.Comm, name: str) -> None:
-    over = VARIANTS[name]
+def run_bounded(comm: MPI.Comm, over: list[str]) -> None:
+    """Run the coarse dam break with these overrides and check the bounds."""
     case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, *over])
     out = Rows()
     sim = Simulation(case, comm, out)
     sim.run(progress=False)
     check_bounds(sim, out.rows)
     sim.destroy()
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_extreme_parameters_stay_bounded(comm: MPI.Comm, name: str) -> None:
+    run_bounded(comm, VARIANTS[name])
 
 
 def test_cfl_2_stops_with_energy_growth(comm: MPI.Comm) -> None:
@@ -85,25 +89,12 @@ def test_cfl_2_stops_with_energy_growth(comm: MPI.Comm) -> None:
 
 
 def test_cfl_1_stays_bounded(comm: MPI.Comm) -> None:
-    case = load_case(
-        ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=1", "time.dt_max=0.05"]
-    )
-    out = Rows()
-    sim = Simulation(case, comm, out)
-    sim.run(progress=False)
-    check_bounds(sim, out.rows)
-    sim.destroy()
+    run_bounded(comm, ["time.cfl=1", "time.dt_max=0.05"])
 
 
 def test_coarsest_resolution(comm: MPI.Comm) -> None:
     """a/h = 4 (the coarsest the tank allows with 4 cells across the column's width)."""
-    over = ["grid.cell_size=0.0365", "particles.spacing=0.0365"]
-    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, *over])
-    out = Rows()
-    sim = Simulation(case, comm, out)
-    sim.run(progress=False)
-    check_bounds(sim, out.rows)
-    sim.destroy()
+    run_bounded(comm, ["grid.cell_size=0.0365", "particles.spacing=0.0365"])
 
 
 STILL = """
