@@ -173,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     log(comm, f"  models: {', '.join(on)}")
     log(comm, f"  leaves out: {', '.join(off) if off else 'nothing'}")
+    for warning in sim.setup_warnings():
+        log(comm, f"  warning: {warning}")
     try:
         lp = sim.run(max_steps=args.max_steps, progress=not args.quiet)
     except SimulationError as e:

@@ -489,7 +489,9 @@ SCHEMA: tuple[Table, ...] = (
             check=interval(0.0, 1.0)),
         Key("beta", FLOAT, 0.1, "MPM weight: `v = beta v_MPM + (1 - beta) v_SPH`.",
             check=interval(0.0, 1.0)),
-        Key("sph_radius", FLOAT, 2.4, "SPH (quintic spline) influence radius.",
+        Key("sph_radius", FLOAT, 2.7, "SPH (quintic spline) influence radius. The paper's "
+            "2.4 makes the square particle lattice linearly unstable under eq. 7 (still "
+            "water drifts); 2.55-2.8 is stable (docs/method.md, section SPH radius).",
             "particle spacings", interval(1.5, 4.0)),
         Key("air_density_ratio", FLOAT, 1e-3, "`rho_min / rho`: the density floor of faces "
             "that receive no particle mass (the light phase).",

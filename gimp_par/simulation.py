@@ -23,6 +23,7 @@ from gimp_par.errors import SimulationError
 from gimp_par.grid import N_STATE_FIELDS, Grid, ghost_width_for
 from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
 from gimp_par.kernels.poisson import max_divergence
+from gimp_par.kernels.sph import lattice_stability
 from gimp_par.particles import BlockSeed, Exchanger, Particles, seed_blocks
 from gimp_par.pressure import PressureSolver, SolveStats, push_options
 from gimp_par.step import Physics, Stepper, StepResult
@@ -31,8 +32,10 @@ WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 # A run stops (reason energy_growth) when the total energy KE + PE rises above its initial
 # value by more than this fraction of the energy scale max(|E0|, largest KE so far): no
 # scene has an energy source yet, so growth means a numerical instability (measured: the
-# coarse dam break at CFL 2 gains 6.8%; every stable run loses energy).
+# coarse dam break at CFL 3 gains 8.9%; every stable run loses energy).
 ENERGY_GROWTH_LIMIT = 0.05
+# lattice_stability below this (relative eigenvalue; 0 is neutral) counts as unstable
+LATTICE_UNSTABLE = -1e-9
 
 
 def log(comm: MPI.Comm, msg: str) -> None:
@@ -108,6 +111,20 @@ class Simulation:
         (on if ph.has_viscosity else off).append("viscosity")
         (on if ph.has_sph else off).append("SPH pressure-gradient correction")
         return on, off
+
+    def setup_warnings(self) -> list[str]:
+        """Warnings about the case's choices, printed at start (measured, not guessed)."""
+        warnings = []
+        if self.physics.has_sph:
+            r = self.case.method.sph_radius
+            stability = lattice_stability(r)
+            if stability < LATTICE_UNSTABLE:
+                warnings.append(
+                    f"method.sph_radius = {r:g}: the square particle lattice is linearly "
+                    f"unstable under the SPH gradient (relative eigenvalue {stability:.2e}); "
+                    "still water will drift from it; 2.55-2.8 is stable (docs/method.md)"
+                )
+        return warnings
 
     def sort_particles(self) -> None:
         """Order the particles by cell (stable): memory locality for the transfers."""

@@ -82,7 +82,8 @@ def test_dam_break_matches_the_paper():
     assert (c.fluid.density, c.fluid.viscosity) == (1000.0, 0.0)
     assert c.physics.gravity == (0.0, -9.8)
     m = c.method
-    assert (m.alpha, m.beta, m.sph_radius, m.air_density_ratio) == (0.9, 0.1, 2.4, 1e-3)
+    # the paper's 2.4 makes the particle lattice unstable (docs/method.md): 2.7
+    assert (m.alpha, m.beta, m.sph_radius, m.air_density_ratio) == (0.9, 0.1, 2.7, 1e-3)
     assert c.time.dt == 5e-5 and c.time.cfl is None and c.time.fixed_dt
     assert c.time.end == 2.0
     assert (c.output.interval, c.output.timeseries_interval) == (0.05, 0.0025)
@@ -120,7 +121,7 @@ def test_defaults():
     assert c.particles.spacing == 0.01 and c.particles.per_cell == 1
     assert c.fluid.density == 1000.0 and c.fluid.blocks[0].u == 0.0
     assert c.physics.gravity == (0.0, -9.8)
-    assert c.method == c.method.__class__(0.9, 0.1, 2.4, 1e-3, 1.5)
+    assert c.method == c.method.__class__(0.9, 0.1, 2.7, 1e-3, 1.5)
     assert c.time.dt_max == 1e-3 and c.time.dt_min == 1e-9
     assert c.output.interval == 0.5 / 20
     assert c.output.timeseries_interval == 0.5 / 200

@@ -76,16 +76,21 @@ def test_extreme_parameters_stay_bounded(comm: MPI.Comm, name: str) -> None:
     run_bounded(comm, VARIANTS[name])
 
 
-def test_cfl_2_stops_with_energy_growth(comm: MPI.Comm) -> None:
-    """CFL 2 is unstable on the coarse dam break: the total energy grows (6.8% measured)
-    and the run stops with the documented energy_growth error, on every rank."""
+def test_cfl_3_stops_with_energy_growth(comm: MPI.Comm) -> None:
+    """CFL 3 is unstable on the coarse dam break: the total energy grows (8.9% measured)
+    and the run stops with the documented energy_growth error, on every rank. (CFL 2
+    gained 5.2% with the paper's sph_radius 2.4 and now stays bounded, below.)"""
     case = load_case(
-        ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=2", "time.dt_max=0.05"]
+        ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=3", "time.dt_max=0.05"]
     )
     sim = Simulation(case, comm, Rows())
     with pytest.raises(SimulationError, match="energy_growth"):
         sim.run(progress=False)
     sim.destroy()
+
+
+def test_cfl_2_stays_bounded(comm: MPI.Comm) -> None:
+    run_bounded(comm, ["time.cfl=2", "time.dt_max=0.05"])
 
 
 def test_cfl_1_stays_bounded(comm: MPI.Comm) -> None:

@@ -26,17 +26,29 @@ COARSE_DAM = [
 
 
 def test_hydrostatic_tank_pressure_and_stillness(comm: MPI.Comm) -> None:
-    """Still water from a lattice start: bottom pressure within 1% of rho g (H - y) + the
-    light column, and the largest velocity below 1% of sqrt(g H), over 0.25 s only: after
-    about 0.4 s an instability grows to 1.1-1.8% of sqrt(g H) (docs/validation.md, open)."""
-    sim, rows = run_case(comm, "cases/hydrostatic.toml", ["time.end=0.25"])
+    """Still water from a lattice start, 2 s: bottom pressure within 1% of rho g (H - y) +
+    the light column; the largest speed below 1% of sqrt(g H) throughout, and below
+    1e-4 m/s (0.007%) once the start-up transient (3e-4 m/s at t = 0.01 s) has settled."""
+    sim, rows = run_case(comm, "cases/hydrostatic.toml", ["time.end=2.0"])
     H, g, rho = 0.2, 9.8, 1000.0
     probe = next(p for p in sim.case.probes if p.name == "bottom_centre")
     expected = rho * g * (H - probe.y) + 1e-3 * rho * g * (0.3 - H)
-    last = rows[-1]
-    assert abs(last["p_bottom_centre"] - expected) <= 0.01 * expected
+    for r in rows[1:]:
+        assert abs(r["p_bottom_centre"] - expected) <= 0.01 * expected
     assert max(r["max_speed"] for r in rows) <= 0.01 * math.sqrt(g * H)
-    assert last["mass"] == pytest.approx(rows[0]["mass"], rel=1e-14)
+    settled = [r["max_speed"] for r in rows if r["time"] >= 0.5]
+    assert settled and max(settled) <= 1e-4  # measured 2.7e-5 at 0.5 s, 1.2e-5 at 2 s
+    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-14)
+    sim.destroy()
+
+
+def test_paper_sph_radius_lets_still_water_drift(comm: MPI.Comm) -> None:
+    """The same tank with the paper's sph_radius = 2.4 leaves the lattice (a shear mode of
+    eq. 7 is unstable there, docs/method.md): the stillness test above can fail."""
+    sim, rows = run_case(comm, "cases/hydrostatic.toml",
+                         ["time.end=1.6", "method.sph_radius=2.4"])
+    assert any("linearly unstable" in w for w in sim.setup_warnings())
+    assert max(r["max_speed"] for r in rows if r["time"] >= 1.4) > 1e-3  # measured ~1e-2
     sim.destroy()
 
 
@@ -84,16 +96,16 @@ def test_coarse_dam_break_front_and_clustering(comm: MPI.Comm) -> None:
 
 
 def test_sph_correction_suppresses_clustering(comm: MPI.Comm) -> None:
-    """a/h = 10 to t = 0.3 s: the interior cell-mass spread with the paper's beta = 0.1 is
+    """a/h = 10 to t = 0.5 s: the interior cell-mass spread with the paper's beta = 0.1 is
     small, and without the SPH step (beta = 1) it is at least 1.5 times as large (measured:
-    mean 0.123 against 0.238; at a/h = 40 over 2 s: 0.120 against 0.447)."""
+    mean 0.163 against 0.335; at a/h = 40 over 2 s: 0.128 against 0.447)."""
     spread = {}
     for beta in (0.1, 1.0):
-        over = [*COARSE_DAM, "time.end=0.3", f"method.beta={beta}"]
+        over = [*COARSE_DAM, "time.end=0.5", f"method.beta={beta}"]
         sim, rows = run_case(comm, "cases/dam_break_cfl.toml", over)
         spread[beta] = float(np.mean([r["mass_spread"] for r in rows[1:]]))
         sim.destroy()
-    assert spread[0.1] <= 0.15
+    assert spread[0.1] <= 0.2
     assert spread[1.0] >= 1.5 * spread[0.1]
 
 

@@ -99,6 +99,52 @@ def test_quintic_dwdr_matches_finite_differences():
     assert sph.quintic_dwdr(3.0 * hs, hs) == 0.0
 
 
+def test_quintic_d2wdr2_matches_finite_differences():
+    hs = 0.9
+    eps = 1e-6
+    scale = abs(sph.quintic_d2wdr2(0.0, hs))
+    for r in np.linspace(0.01, 2.99, 97) * hs:
+        fd = (sph.quintic_dwdr(r + eps, hs) - sph.quintic_dwdr(r - eps, hs)) / (2 * eps)
+        assert abs(sph.quintic_d2wdr2(r, hs) - fd) < 1e-6 * (abs(fd) + 1e-3 * scale)
+    assert sph.quintic_d2wdr2(3.0 * hs, hs) == 0.0
+
+
+@pytest.mark.parametrize("kx, ky, ex, ey", [
+    (2 * math.pi / 5, 0.0, 0.0, 1.0),        # transverse (shear) wave along x
+    (0.0, 0.8 * math.pi, 1.0, 0.0),          # the unstable mode of R = 2.4
+    (2 * math.pi / 3, 2 * math.pi / 7, 0.6, 0.8),
+])
+@pytest.mark.parametrize("radius", [2.4, 2.7])
+def test_lattice_dynamical_matrix_is_the_linear_response_of_eq7(radius, kx, ky, ex, ey):
+    """Displace a unit lattice under uniform pressure P by eps e cos(k.x): the change of
+    the eq. 7 gradient at a central particle is 2 P V eps D(k) e (the analysis's claim)."""
+    m = 8
+    x, y = lattice(2 * m + 1, 2 * m + 1, 1.0, -m - 0.5, -m - 0.5)
+    centre = int(np.argmin(x * x + y * y))
+    n = len(x)
+    P, eps = 1000.0, 1e-6
+    p, vol = np.full(n, P), np.ones(n)
+    g0x, g0y, _ = gradient(x, y, p, vol, radius, [0, 0, 0, 0], 2 * m + 1, 2 * m + 1,
+                           g=(0.0, 0.0))
+    phase = np.cos(kx * x + ky * y)
+    g1x, g1y, _ = gradient(x + eps * ex * phase, y + eps * ey * phase, p, vol, radius,
+                           [0, 0, 0, 0], 2 * m + 1, 2 * m + 1, g=(0.0, 0.0))
+    measured = np.array([g1x[centre] - g0x[centre], g1y[centre] - g0y[centre]])
+    predicted = 2 * P * eps * sph.lattice_dynamical_matrix(kx, ky, radius) @ [ex, ey]
+    assert np.allclose(measured, predicted, rtol=1e-4, atol=1e-6 * 2 * P * eps)
+
+
+def test_paper_radius_makes_the_lattice_unstable_and_2_7_does_not():
+    """The still-water drift of docs/method.md: at the paper's 2.4 spacings a shear mode
+    of the square lattice has a negative eigenvalue; 2.55-2.8 has none."""
+    assert sph.lattice_stability(2.4) < -1e-3
+    assert sph.lattice_stability(2.1) < sph.lattice_stability(2.4)
+    for radius in (2.55, 2.7, 2.8):
+        assert sph.lattice_stability(radius) >= -1e-12
+    assert sph.lattice_stability(3.0) < -1e-3
+    assert np.allclose(sph.lattice_dynamical_matrix(0.0, 0.0, 2.7), 0.0)
+
+
 # --------------------------------------------------- least-squares pressure
 def make_state(nxc, nyc, h, gi0, gj0, gnx, gny, pfun, wet):
     """Local ghosted state[jl, il, 8] with p = pfun(xc, yc) and mass 1 on wet cells.

@@ -61,6 +61,24 @@ def quintic_dwdr(r, hs):
     return sigma * d / hs
 
 
+@numba.njit(cache=True)
+def quintic_d2wdr2(r, hs):
+    """d2W/dr2 (1/m^4) of the quintic spline; r, hs in m. Zero for r >= 3 hs."""
+    q = r / hs
+    if q >= 3.0:
+        return 0.0
+    sigma = 7.0 / (478.0 * math.pi * hs * hs)
+    t3 = 3.0 - q
+    d = 20.0 * t3 * t3 * t3
+    if q < 2.0:
+        t2 = 2.0 - q
+        d -= 120.0 * t2 * t2 * t2
+        if q < 1.0:
+            t1 = 1.0 - q
+            d += 300.0 * t1 * t1 * t1
+    return sigma * d / (hs * hs)
+
+
 # ------------------------------------------------------- least-squares pressure
 @numba.njit(cache=True)
 def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
@@ -309,3 +327,54 @@ def lattice_gradient_factor(spacing, radius):
                 continue
             bxx -= quintic_dwdr(r, hs) * xb * xb / r * spacing * spacing
     return 1.0 / bxx
+
+
+# ---------------------------------------------------- lattice stability analysis
+def lattice_dynamical_matrix(kx: float, ky: float, radius: float) -> np.ndarray:
+    """Dynamical matrix D(k) (2x2, per unit spacing^-4) of eq. 7 on the unit square lattice.
+
+    Under a locally uniform pressure P, eq. 7 is the force of the pair potential
+    phi(r) = (2 P V / rho) W(r) (the lattice factor of lattice_gradient_factor aside),
+    so a small displacement u_a of the lattice particles obeys
+    u_a'' = -sum_b H(r_b) (u_a - u_b), H = grad grad W. A plane wave u = e exp(i k.x)
+    has omega^2 e = (2 P V / rho) D(k) e with D(k) = sum_b H(r_b) (1 - cos k.r_b).
+    A negative eigenvalue of D for some k means the lattice is linearly unstable:
+    still water drifts away from it at a rate that grows with the pressure.
+    k in rad per spacing, radius in spacings (the case's ``method.sph_radius``).
+    """
+    hs = radius / 3.0
+    m = int(math.ceil(radius)) + 1
+    d = np.zeros((2, 2))
+    for j in range(-m, m + 1):
+        for i in range(-m, m + 1):
+            if i == 0 and j == 0:
+                continue
+            r = math.hypot(i, j)
+            if r >= radius:
+                continue
+            ex, ey = i / r, j / r
+            w1 = quintic_dwdr(r, hs) / r
+            w2 = quintic_d2wdr2(r, hs)
+            c = 1.0 - math.cos(kx * i + ky * j)
+            d[0, 0] += c * (w2 * ex * ex + w1 * (1.0 - ex * ex))
+            d[0, 1] += c * (w2 - w1) * ex * ey
+            d[1, 1] += c * (w2 * ey * ey + w1 * (1.0 - ey * ey))
+    d[1, 0] = d[0, 1]
+    return d
+
+
+def lattice_stability(radius: float, nk: int = 33) -> float:
+    """Smallest eigenvalue of D(k) over the Brillouin zone, relative to the largest.
+
+    Negative: the square particle lattice is unstable under eq. 7 at this influence
+    radius (spacings); zero (k = 0 only) or positive: stable. The zone [0, pi]^2 is
+    sampled on nk x nk points (D is even in each component of k). Dimensionless.
+    """
+    ks = np.linspace(0.0, math.pi, nk)
+    lo, hi = np.inf, 0.0
+    for kx in ks:
+        for ky in ks:
+            ev = np.linalg.eigvalsh(lattice_dynamical_matrix(kx, ky, radius))
+            lo = min(lo, ev[0])
+            hi = max(hi, ev[1])
+    return lo / hi
