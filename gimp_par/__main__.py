@@ -3,15 +3,19 @@
 Options this parser does not know go to PETSc, so `-pressure_ksp_monitor` or
 `-pressure_ksp_rtol 1e-10` work. Exit codes: 0 done, 2 bad input (case file, command
 line, output directory; printed as one line, the same on every rank), 3 the simulation
-failed (non-finite values, escaped particles, KSP divergence). An unexpected exception
-on any rank aborts the whole MPI job with the rank and the traceback: nothing hangs.
+failed (non-finite values, escaped particles, KSP divergence), 4 stopped on SIGTERM or
+SIGINT after writing a checkpoint (`--restart latest` continues). An unexpected
+exception on any rank records it in run.json and aborts the whole MPI job with the rank
+and the traceback: nothing hangs.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import signal
 import subprocess
 import sys
 import time
@@ -21,9 +25,11 @@ from pathlib import Path
 from gimp_par.errors import (
     EXIT_BAD_INPUT,
     EXIT_RUNTIME_FAILURE,
+    EXIT_STOPPED,
     ArgError,
     CaseError,
     RaisingArgumentParser,
+    RunStopped,
     SimulationError,
     add_override_option,
 )
@@ -37,7 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Any other option goes to PETSc, e.g. -pressure_ksp_monitor.",
         allow_abbrev=False,
     )
-    p.add_argument("case", help="case file (TOML), see docs/case_schema.md")
+    p.add_argument("case", nargs="?", default=None,
+                   help="case file (TOML), see docs/case_schema.md; optional with --restart")
+    p.add_argument("--restart", default=None, metavar="CHECKPOINT",
+                   help='continue from a checkpoint: its file, its run directory, or "latest" '
+                        "(the newest in --out or the case's run directory)")
     p.add_argument("--out", type=Path, default=None, help="run directory (default runs/<name>)")
     add_override_option(p)
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty run directory")
@@ -47,8 +57,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 
+_RUN_DIR: list[Path] = []  # the run directory, once known (for the abort hook)
+
+
+def _record_abort(rank: int, exc: BaseException) -> None:
+    """Best effort: mark run.json "aborted" with the failing rank and its error."""
+    if not _RUN_DIR:
+        return
+    path = _RUN_DIR[0] / "run.json"
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+        info.update(status="aborted", message=f"rank {rank}: {type(exc).__name__}: {exc}",
+                    end_time=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        tmp = path.with_name(f"run.json.abort{rank}")
+        tmp.write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+        tmp.replace(path)
+    except (OSError, ValueError):
+        pass
+
+
 def _install_abort_hook() -> None:
-    """An uncaught exception on any rank prints it with the rank and aborts every rank."""
+    """An uncaught exception on any rank prints it with the rank, records it in run.json
+    and aborts every rank."""
 
     def hook(exc_type, exc, tb) -> None:  # type: ignore[no-untyped-def]
         from mpi4py import MPI
@@ -57,6 +87,7 @@ def _install_abort_hook() -> None:
         text = "".join(traceback.format_exception(exc_type, exc, tb))
         sys.stderr.write(f"gimp_par: rank {rank} failed, aborting the job:\n{text}")
         sys.stderr.flush()
+        _record_abort(rank, exc)
         MPI.COMM_WORLD.Abort(EXIT_RUNTIME_FAILURE)
 
     sys.excepthook = hook
@@ -107,6 +138,29 @@ def provenance(argv: list[str], nranks: int, overrides: list[str]) -> dict[str, 
     }
 
 
+def _connect_checkpoints(sim: object, out: object, run_dir: Path) -> None:
+    """Signals stop the run at the next step with a checkpoint; the case's intervals write
+    more; GIMP_PAR_INJECT_FAULT=RANK:STEP makes that rank fail (for the tests)."""
+    from gimp_par.checkpoint import write_checkpoint
+
+    keep = sim.case.output.checkpoints_kept
+
+    def writer(s: object) -> str:
+        state = {"timeseries_rows": out.timeseries_rows, "snapshot_index": s.loop.snapshot_index}
+        return str(write_checkpoint(s, run_dir, state, out.provenance_json, keep))
+
+    def on_signal(signum: int, _frame: object) -> None:
+        sim.stop_signal = signum
+
+    sim.checkpoint_writer = writer
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+    fault = os.environ.get("GIMP_PAR_INJECT_FAULT", "")
+    if fault:
+        rank_s, _, step_s = fault.partition(":")
+        sim.inject_fault = (int(rank_s), int(step_s))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (collective)."""
     argv = list(sys.argv if argv is None else argv)
@@ -138,32 +192,76 @@ def main(argv: list[str] | None = None) -> int:
     if arg_error is not None:
         return fail(f"command line: {arg_error}", EXIT_BAD_INPUT)
 
-    from gimp_par.case import load_case
+    from gimp_par.case import load_case, parse_case
 
+    restart_meta = None
     try:
-        case = load_case(args.case, args.overrides)
         if args.max_steps is not None and args.max_steps < 0:
             raise CaseError("--max-steps", args.max_steps, "must be >= 0")
+        if args.restart is None:
+            if args.case is None:
+                raise CaseError("case", None, "a case file is required (or --restart)")
+            case = load_case(args.case, args.overrides)
+        else:
+            from gimp_par.checkpoint import read_checkpoint_meta, resolve_restart
+
+            hint = args.out
+            if hint is None and args.case is not None:
+                from gimp_par.simulation import run_dir_default
+
+                hint = run_dir_default(load_case(args.case, args.overrides))
+            ckpt = resolve_restart(args.restart, hint)
+            restart_meta = read_checkpoint_meta(comm, ckpt)
+            if args.case is not None:
+                text = Path(args.case).read_text(encoding="utf-8")
+                if text != restart_meta["case_toml"]:
+                    raise CaseError("case", args.case, f"differs from the case {ckpt} was "
+                                    "written with (give no case file to use that one)")
+            saved = json.loads(restart_meta["overrides"])
+            case = parse_case(restart_meta["case_toml"], restart_meta["case_source"],
+                              [*saved, *args.overrides])
+            run_dir_of_ckpt = ckpt.resolve().parent.parent
+            if args.out is not None and Path(args.out).resolve() != run_dir_of_ckpt:
+                raise CaseError("--out", str(args.out), f"a restart continues in the "
+                                f"checkpoint's run directory {run_dir_of_ckpt}")
     except CaseError as e:
         return fail(str(e), EXIT_BAD_INPUT)
 
     from gimp_par.output import TIMING_FILE, RunOutput, prepare_run_dir
     from gimp_par.simulation import Simulation, log, run_dir_default
 
-    out_dir = args.out if args.out is not None else run_dir_default(case)
-    try:
-        run_dir = prepare_run_dir(comm, out_dir, args.overwrite)
-    except CaseError as e:
-        return fail(str(e), EXIT_BAD_INPUT)
+    if restart_meta is None:
+        out_dir = args.out if args.out is not None else run_dir_default(case)
+        try:
+            run_dir = prepare_run_dir(comm, out_dir, args.overwrite)
+        except CaseError as e:
+            return fail(str(e), EXIT_BAD_INPUT)
+    else:
+        run_dir = run_dir_of_ckpt
+    _RUN_DIR.append(run_dir)
 
     nranks = comm.Get_size()
-    prov = provenance(argv, nranks, args.overrides)
+    prov = provenance(argv, nranks, list(case.overrides))
     t0 = time.perf_counter()
     sim = Simulation(case, comm)
+    resume = None
+    if restart_meta is not None:
+        from gimp_par.checkpoint import restore_checkpoint
+
+        try:
+            resume = restore_checkpoint(sim, ckpt, restart_meta)
+        except CaseError as e:
+            sim.destroy()
+            return fail(str(e), EXIT_BAD_INPUT)
+        resume["restart"] = {"checkpoint": str(ckpt), "time": sim.loop.t,
+                             "step": sim.loop.step, "ranks": nranks,
+                             "checkpoint_ranks": int(restart_meta["n_ranks"])}
     out = RunOutput(
-        comm, run_dir, case.source_text, prov, case.nx_cells, case.ny_cells, case.grid.cell_size
+        comm, run_dir, case.source_text, prov, case.nx_cells, case.ny_cells,
+        case.grid.cell_size, resume=resume,
     )
     sim.output = out
+    _connect_checkpoints(sim, out, run_dir)
     on, off = sim.modelled_terms()
     n_total = comm.allreduce(sim.parts.n)
     log(
@@ -171,12 +269,19 @@ def main(argv: list[str] | None = None) -> int:
         f"gimp_par {prov['gimp_par']}: case '{case.name}' on {nranks} rank(s), "
         f"{case.nx_cells} x {case.ny_cells} cells, {n_total} particles -> {run_dir}",
     )
+    if restart_meta is not None:
+        log(comm, f"  restart from {ckpt} (t = {sim.loop.t:.6g} s, step {sim.loop.step}, "
+                  f"written on {restart_meta['n_ranks']} rank(s))")
     log(comm, f"  models: {', '.join(on)}")
     log(comm, f"  leaves out: {', '.join(off) if off else 'nothing'}")
+    if case.preset:
+        chosen = ", ".join(f"{k} = {v:g}" for k, v in case.preset_values) or "nothing"
+        log(comm, f"  preset {case.preset}: sets {chosen} (the case's own keys win)")
     for warning in sim.setup_warnings():
         log(comm, f"  warning: {warning}")
     try:
-        lp = sim.run(max_steps=args.max_steps, progress=not args.quiet)
+        lp = sim.run(max_steps=args.max_steps, progress=not args.quiet,
+                     restarted=restart_meta is not None)
     except SimulationError as e:
         out.finish("failed", str(e))
         sim.destroy()
@@ -184,6 +289,13 @@ def main(argv: list[str] | None = None) -> int:
             f"simulation failed at t = {sim.loop.t:.6g} s, step {sim.loop.step}: {e}",
             EXIT_RUNTIME_FAILURE,
         )
+    except RunStopped as e:
+        msg = (f"stopped by signal {e.signum} at t = {sim.loop.t:.6g} s, step "
+               f"{sim.loop.step}; checkpoint {e.checkpoint}")
+        out.finish("stopped", msg)
+        sim.destroy()
+        log(comm, f"gimp_par: {msg}; continue with --restart latest")
+        return EXIT_STOPPED
     wall = time.perf_counter() - t0
     phases = sim.phase_times()
     out.finish("completed", f"{lp.step} steps in {wall:.2f} s")

@@ -11,6 +11,7 @@ import argparse
 
 EXIT_BAD_INPUT = 2
 EXIT_RUNTIME_FAILURE = 3
+EXIT_STOPPED = 4  # stopped cleanly on SIGTERM/SIGINT after writing a checkpoint
 
 
 class CaseError(ValueError):
@@ -29,6 +30,15 @@ class SimulationError(RuntimeError):
     def __init__(self, reason: str, message: str) -> None:
         self.reason = reason
         super().__init__(f"{reason}: {message}")
+
+
+class RunStopped(Exception):
+    """The run stopped cleanly on a signal (collective: every rank raises it at one step)."""
+
+    def __init__(self, signum: int, checkpoint: str) -> None:
+        self.signum = signum
+        self.checkpoint = checkpoint
+        super().__init__(f"stopped by signal {signum}; checkpoint {checkpoint}")
 
 
 class ArgError(Exception):

@@ -36,6 +36,7 @@ import csv
 import json
 import numbers
 import os
+import re
 import time as _time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
@@ -350,7 +351,12 @@ class RunOutput:
         nx_cells: int,
         ny_cells: int,
         cell_size: float,
+        resume: dict[str, Any] | None = None,
     ) -> None:
+        """`resume` (a restart into the existing run directory): `timeseries_rows` and
+        `snapshot_index` where the checkpoint stood, and `restart` (what to record in
+        run.json). Later rows and snapshots (written after the checkpoint, before the
+        run was stopped) are dropped; earlier ones are kept and indexed again."""
         if int(nx_cells) < 1 or int(ny_cells) < 1 or not float(cell_size) > 0.0:
             raise ValueError(
                 f"RunOutput: need nx_cells, ny_cells >= 1 and cell_size > 0, got "
@@ -365,10 +371,13 @@ class RunOutput:
         self._ts_keys: list[str] | None = None
         self._ts_file = None
         self._run_info: dict[str, Any] = {}
+        self.timeseries_rows = 0  # rank 0: rows written to timeseries.csv
 
         def start() -> tuple[str, str, str]:
             d = Path(run_dir).absolute()
             prov_json = json.dumps(provenance)
+            if resume is not None:
+                return self._resume(d, case_text, provenance, resume)
             self._run_info = {
                 "status": "running",
                 "message": "",
@@ -392,6 +401,53 @@ class RunOutput:
 
         d, self.case_text, self.provenance_json = _on_root(comm, start)
         self.run_dir = Path(d)
+
+    def _resume(self, d: Path, case_text: str, provenance: dict[str, Any],
+                resume: dict[str, Any]) -> tuple[str, str, str]:
+        """Rank 0: reopen run directory `d` where a checkpoint stood (see __init__)."""
+        prov_json = json.dumps(provenance)
+        try:
+            info = json.loads((d / RUN_FILE).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            info = {}
+        restarts = list(info.get("restarts", []))
+        restarts.append(dict(resume.get("restart", {}), time_utc=_now_utc()))
+        self._run_info = {
+            "status": "running",
+            "message": "",
+            "start_time": info.get("start_time", _now_utc()),
+            "end_time": None,
+            "wall_time_s": None,
+            "n_ranks": self.comm.size,
+            "grid": {"nx_cells": self.nx_cells, "ny_cells": self.ny_cells,
+                     "cell_size": self.cell_size},
+            "n_snapshots": 0,
+            "provenance": json.loads(prov_json),
+            "restarts": restarts,
+        }
+        # time series: the header and the rows the checkpoint had seen
+        rows = int(resume["timeseries_rows"])
+        ts = d / TIMESERIES_FILE
+        if rows > 0 and ts.is_file():
+            with open(ts, encoding="utf-8", newline="") as f:
+                kept = [line for _, line in zip(range(rows + 1), f, strict=False)]
+            _atomic_write_text(ts, "".join(kept))
+            self._ts_keys = next(csv.reader(kept[:1]))
+            self._ts_file = open(ts, "a", encoding="utf-8", newline="")
+        self.timeseries_rows = rows
+        # snapshots: keep those before the checkpoint's next index, drop the rest
+        (d / SNAPSHOT_DIR).mkdir(parents=True, exist_ok=True)
+        next_index = int(resume["snapshot_index"])
+        for p in sorted((d / SNAPSHOT_DIR).glob("snap_*.h5*")):
+            m = re.fullmatch(r"snap_(\d+)\.h5", p.name)
+            if m is None or int(m.group(1)) >= next_index:
+                p.unlink()
+                continue
+            self._snapshots[int(m.group(1))] = _snapshot_record(p, self.ny_cells, self.nx_cells)
+        self._run_info["n_snapshots"] = len(self._snapshots)
+        _atomic_write_text(d / XDMF_FILE, self.xdmf_text())
+        self._write_run_json(d)
+        return str(d), case_text, prov_json
 
     # -- paths ---------------------------------------------------------------------------
     @property
@@ -578,6 +634,7 @@ class RunOutput:
             )
         csv.writer(self._ts_file).writerow([_csv_value(row[k]) for k in self._ts_keys])
         self._ts_file.flush()
+        self.timeseries_rows += 1
 
     # -- end -----------------------------------------------------------------------------
     def finish(self, status: str, message: str = "") -> None:
@@ -601,6 +658,20 @@ class RunOutput:
 
     def _write_run_json(self, run_dir: Path) -> None:
         _atomic_write_text(run_dir / RUN_FILE, json.dumps(self._run_info, indent=2) + "\n")
+
+
+def _snapshot_record(path: Path, ny: int, nx: int) -> dict[str, Any]:
+    """The XDMF index record of an existing snapshot file (as write_snapshot makes it)."""
+    with h5py.File(path, "r") as f:
+        return {
+            "index": int(f.attrs["index"]),
+            "time": float(f.attrs["time"]),
+            "step": int(f.attrs["step"]),
+            "file": f"{SNAPSHOT_DIR}/{path.name}",
+            "n": int(f.attrs["n_particles"]),
+            "particles": [(k, d.dtype.str) for k, d in f["particles"].items()],
+            "cells": [(k, d.dtype.str) for k, d in f["grid"].items() if d.shape == (ny, nx)],
+        }
 
 
 def _csv_value(v: object) -> str:

@@ -72,6 +72,7 @@ class PressureSolver:
         self.x_guess = self.x.duplicate()
         self._fallback_ksp: PETSc.KSP | None = None
         self.fallbacks = 0
+        self.fresh_setup_next = False  # rebuild the preconditioner from scratch next solve
         rows, cols = self._coo_pattern()
         self.A.setPreallocationCOO(rows, cols)
         self.values = np.zeros(cols.size)
@@ -80,12 +81,17 @@ class PressureSolver:
         if closed:
             self.nullspace = PETSc.NullSpace().create(constant=True, comm=self.A.getComm())
             self.A.setNullSpace(self.nullspace)
-        self.ksp = PETSc.KSP().create(comm=self.A.getComm())
-        self.ksp.setOptionsPrefix(PREFIX)
-        self.ksp.setOperators(self.A)
-        self.ksp.setInitialGuessNonzero(True)
-        self.ksp.setFromOptions()
+        self.ksp = self._new_ksp()
         self.faces = np.zeros((*grid.ghost_nodes.shape, poisson.N_FACE_FIELDS))
+
+    def _new_ksp(self) -> PETSc.KSP:
+        """The main KSP (CG + GAMG by default) under the options prefix `pressure_`."""
+        ksp = PETSc.KSP().create(comm=self.A.getComm())
+        ksp.setOptionsPrefix(PREFIX)
+        ksp.setOperators(self.A)
+        ksp.setInitialGuessNonzero(True)
+        ksp.setFromOptions()
+        return ksp
 
     def _coo_pattern(self) -> tuple[np.ndarray, np.ndarray]:
         """Global row and column indices (S, W, C, E, N order) of the owned rows' entries.
@@ -186,6 +192,13 @@ class PressureSolver:
         run stop.
         """
         self.x.copy(self.x_guess)
+        if self.fresh_setup_next:
+            # GAMG reuses parts of its earlier set-ups (3.4x cheaper than a fresh one, and
+            # the iterations depend on that history): a periodic fresh set-up makes the run
+            # independent of where it was started, so a restart continues bit for bit
+            self.ksp.destroy()
+            self.ksp = self._new_ksp()
+            self.fresh_setup_next = False
         self.ksp.setOperators(self.A)
         self.ksp.solve(self.b, self.x)
         reason = int(self.ksp.getConvergedReason())

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from mpi4py import MPI
 
 from gimp_par import diagnostics as diag
 from gimp_par.case import Case
-from gimp_par.errors import SimulationError
+from gimp_par.errors import RunStopped, SimulationError
 from gimp_par.grid import N_STATE_FIELDS, Grid, ghost_width_for
 from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
 from gimp_par.kernels.poisson import max_divergence
@@ -34,6 +35,10 @@ WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 # scene has an energy source yet, so growth means a numerical instability (measured: the
 # coarse dam break at CFL 3 gains 8.9%; every stable run loses energy).
 ENERGY_GROWTH_LIMIT = 0.05
+# Every ALIGN_STEPS steps the particles are sorted by cell and the pressure solver builds
+# its preconditioner from scratch; checkpoints are written only at these steps, so that a
+# restart begins exactly where the continuous run stands (no history elsewhere).
+ALIGN_STEPS = 50
 # lattice_stability below this (relative eigenvalue; 0 is neutral) counts as unstable
 LATTICE_UNSTABLE = -1e-9
 
@@ -61,6 +66,7 @@ class LoopState:
     max_div: float = 0.0
     energy0: float | None = None
     ke_max: float = 0.0
+    next_checkpoint: float = math.inf
 
 
 class Simulation:
@@ -98,6 +104,15 @@ class Simulation:
         )
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
         self.loop = LoopState()
+        # set by the command line: a signal number to stop at (any rank), a function that
+        # writes a checkpoint (collective, returns its path), and a fault to inject for
+        # the tests ((rank, step): raise on that rank before that step)
+        self.stop_signal = 0
+        self.checkpoint_writer: Callable[[Simulation], str] | None = None
+        self.inject_fault: tuple[int, int] | None = None
+        self.stop_requested = False
+        self.wall_checkpoint_due = False
+        self._next_wall_checkpoint = math.inf
         self._last_dt = 0.0
         self.sort_particles()
         self._g_abs = math.hypot(*case.physics.gravity)
@@ -158,7 +173,7 @@ class Simulation:
     def check_health(self, lost: int, bad: int, removed: int) -> None:
         """One all-reduce per step: fastest particle and failure counters (collective)."""
         p = self.parts
-        local = np.zeros(4)
+        local = np.zeros(6)
         if p.n:
             vmax = float(np.sqrt(np.max(p.u * p.u + p.v * p.v)))
             finite = math.isfinite(vmax) and bool(np.isfinite(p.x).all() and np.isfinite(p.y).all())
@@ -166,9 +181,15 @@ class Simulation:
             local[1] = 0.0 if finite else 1.0
         local[2] = lost
         local[3] = bad
-        glob = np.empty(4)
+        local[4] = self.stop_signal  # a signal seen on any rank stops every rank
+        if self.comm.rank == 0:  # rank 0's clock decides a wall-clock checkpoint
+            local[5] = 1.0 if time.perf_counter() >= self._next_wall_checkpoint else 0.0
+        glob = np.empty(6)
         self.comm.Allreduce(local, glob, op=MPI.MAX)
         self.loop.max_speed = glob[0]
+        self.stop_requested = glob[4] > 0
+        self.stop_signal = int(glob[4])
+        self.wall_checkpoint_due = glob[5] > 0
         if glob[1] > 0:
             raise SimulationError(
                 "non_finite", f"non-finite particle state at step {self.loop.step}"
@@ -288,25 +309,37 @@ class Simulation:
         return parts, grid
 
     # -- the loop ---------------------------------------------------------------------
-    def run(self, max_steps: int | None = None, progress: bool = True) -> LoopState:
-        """Advance to time.end (or max_steps); returns the final loop state. Collective."""
-        c, lp, comm = self.case, self.loop, self.comm
+    def run(self, max_steps: int | None = None, progress: bool = True,
+            restarted: bool = False) -> LoopState:
+        """Advance to time.end (or max_steps); returns the final loop state. Collective.
+
+        `restarted`: the loop state came from a checkpoint, so the t = 0 record is not
+        repeated. Raises RunStopped after writing a checkpoint when a signal arrived.
+        """
+        c, lp = self.case, self.loop
+        comm = self.comm
         out = self.output
         t_start = time.perf_counter()
         next_progress = t_start + c.output.progress_interval if progress else math.inf
         self._last_dt = 0.0
         ts_dt = c.output.timeseries_interval
         snap_dt = c.output.interval
-        # t = 0: the initial state (P2G only, no pressure yet)
-        self.stepper.transfer_to_grid()
-        self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
-        last_progress_step, last_progress_wall = 0, t_start
+        ck_dt, ck_wall = c.output.checkpoint_interval, c.output.checkpoint_wall_interval
+        if ck_wall > 0:
+            self._next_wall_checkpoint = t_start + ck_wall
+        if not restarted:
+            # t = 0: the initial state (P2G only, no pressure yet)
+            lp.next_checkpoint = ck_dt if ck_dt > 0 else math.inf
+            self.stepper.transfer_to_grid()
+            self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
+        last_progress_step, last_progress_wall = lp.step, t_start
         while lp.t < c.time.end * (1 - 1e-12):
             if max_steps is not None and lp.step >= max_steps:
                 break
             res = self.advance()
             dt = self._last_dt
             self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
+            self._maybe_checkpoint(ck_dt, ck_wall)
             now = time.perf_counter()
             if now >= next_progress:
                 rate = (lp.step - last_progress_step) / max(now - last_progress_wall, 1e-9)
@@ -320,6 +353,31 @@ class Simulation:
                 next_progress = now + c.output.progress_interval
                 last_progress_step, last_progress_wall = lp.step, now
         return lp
+
+    def _maybe_checkpoint(self, ck_dt: float, ck_wall: float) -> None:
+        """Write a checkpoint when one is due or a signal asked to stop, at the next step
+        that is a multiple of ALIGN_STEPS (collective: the decision uses only all-reduced
+        or identical values); then stop if asked."""
+        lp = self.loop
+        eps = 1e-9 * max(self.case.time.end, 1.0)
+        at_end = lp.t >= self.case.time.end * (1 - 1e-12)
+        due = (lp.t >= lp.next_checkpoint - eps and not at_end) or self.wall_checkpoint_due
+        if not (due or self.stop_requested) or lp.step % ALIGN_STEPS != 0:
+            return
+        if self.checkpoint_writer is None:
+            if self.stop_requested:
+                raise RunStopped(self.stop_signal, "none (no output directory)")
+            return
+        while lp.next_checkpoint <= lp.t + eps:
+            lp.next_checkpoint += ck_dt if ck_dt > 0 else math.inf
+        t0 = time.perf_counter()
+        path = self.checkpoint_writer(self)
+        self.stepper.timers.add("checkpoint", t0)
+        if ck_wall > 0:
+            self._next_wall_checkpoint = time.perf_counter() + ck_wall
+        self.wall_checkpoint_due = False
+        if self.stop_requested:
+            raise RunStopped(self.stop_signal, path)
 
     def _check_energy(self, row: dict[str, float | int]) -> None:
         """Stop with energy_growth if KE + PE rose without a source (same on every rank)."""
@@ -342,7 +400,12 @@ class Simulation:
         """One step with the chosen dt, the loop bookkeeping, the health all-reduce and the
         periodic sort by cell (collective); no handlers."""
         lp = self.loop
+        if self.inject_fault is not None and self.inject_fault == (self.comm.rank, lp.step):
+            raise RuntimeError(f"injected fault (GIMP_PAR_INJECT_FAULT) on rank "
+                               f"{self.comm.rank} before step {lp.step + 1}")
         dt = self.choose_dt()
+        if lp.step % ALIGN_STEPS == 0:
+            self.solver.fresh_setup_next = True
         res = self.stepper.step(dt)
         lp.t += dt
         lp.step += 1
@@ -357,7 +420,7 @@ class Simulation:
         t0 = time.perf_counter()
         self.check_health(res.lost, res.out_of_array, res.removed)
         t0 = self.stepper.timers.add("health", t0)
-        if lp.step % 50 == 0:
+        if lp.step % ALIGN_STEPS == 0:
             self.sort_particles()
             self.stepper.timers.add("sort", t0)
         return res
