@@ -11,6 +11,7 @@ deterministic: every MPI rank parses the same text and gets the same `Case` or t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import sys
@@ -21,6 +22,40 @@ from pathlib import Path
 from typing import Any
 
 from gimp_par.errors import EXIT_BAD_INPUT, CaseError
+
+# --------------------------------------------------------------------------------------
+# Presets: measured speed/accuracy trade-offs (docs/study.md)
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Preset:
+    """Settings a preset supplies for keys the case leaves out (docs/study.md).
+
+    `resolution`: cells across the thinnest initial fluid block (its smaller side; `a/h`
+    for the dam break), giving grid.cell_size (one particle per cell unless
+    particles.spacing is set); `cfl`, `dt_max` (s): the adaptive step, used only when the
+    case gives neither time.dt nor time.cfl; `alpha`, `beta`: the blends of eqs. 4 and 8.
+    """
+
+    resolution: int
+    cfl: float
+    dt_max: float
+    alpha: float
+    beta: float
+    summary: str
+
+
+# Measured by the dam-break study (docs/study.md): 0.4 s of the Martin & Moyce dam break
+# on 2 ranks of the 2-core CI machine; errors against Martin & Moyce (front with the
+# +0.175 gate-lag shift; residual height for tau <= 2 and tau <= 3).
+PRESETS: dict[str, Preset] = {
+    "fast": Preset(20, 1.0, 0.05, 0.9, 0.1, "1.8 s wall; front 3.8%, height 2.6% / 5.8%"),
+    "balanced": Preset(40, 1.0, 0.05, 0.9, 0.1, "8.2 s wall; front 4.2%, height 2.1% / 3.5%"),
+    "accurate": Preset(80, 0.5, 0.05, 0.9, 0.1,
+                       "117 s wall; front 4.6%, height 1.5% / 2.9%"),
+}
+
 
 # --------------------------------------------------------------------------------------
 # The case: frozen dataclasses
@@ -145,6 +180,9 @@ class OutputSpec:
     particles: bool
     grid: bool
     progress_interval: float
+    checkpoint_interval: float = 0.0
+    checkpoint_wall_interval: float = 0.0
+    checkpoints_kept: int = 2
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,6 +220,8 @@ class Case:
     source: str
     source_text: str
     overrides: tuple[str, ...]
+    preset: str = ""
+    preset_values: tuple[tuple[str, Any], ...] = ()  # (dotted key, value) the preset set
 
     @property
     def nx_cells(self) -> int:
@@ -264,6 +304,12 @@ def _to_float(v: object) -> float:
     return f
 
 
+def _to_int(v: object) -> int:
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise _BadType
+    return v
+
+
 def _to_pair(v: object) -> tuple[float, float]:
     if not isinstance(v, list) or len(v) != 2:
         raise _BadType
@@ -295,6 +341,7 @@ def _to_option(v: object) -> str:
 
 
 FLOAT = Kind("float", _to_float)
+INT = Kind("int", _to_int)
 PAIR = Kind("[float, float]", _to_pair)
 STR = Kind("string", _to_str)
 BOOL = Kind("bool", _to_bool)
@@ -439,6 +486,10 @@ SCHEMA: tuple[Table, ...] = (
             "Run name (used for the run directory and in provenance).",
             check=matches(NAME_PATTERN)),
         Key("description", STR, "", "Free text, copied into the provenance."),
+        Key("preset", STR, "", "A measured speed/accuracy preset (docs/study.md): it "
+            "supplies grid.cell_size, time.cfl and time.dt_max, method.alpha and "
+            "method.beta where the case leaves them out; \"\" = none.",
+            check=one_of("", *PRESETS)),
     )),
     Table("tank", "The rectangular tank `[0, width] x [0, height]`; the origin is the "
           "bottom-left corner.", (
@@ -530,6 +581,13 @@ SCHEMA: tuple[Table, ...] = (
         Key("grid", BOOL, True, "Write grid snapshots."),
         Key("progress_interval", FLOAT, 5.0, "Wall-clock time between progress lines "
             "(rank 0).", "s", POSITIVE),
+        Key("checkpoint_interval", FLOAT, 0.0, "Simulated time between checkpoints "
+            "(`checkpoints/ckpt_<step>.h5`, for `--restart`); 0 = none. A checkpoint is "
+            "also written at a clean stop on SIGTERM or SIGINT.", "s", interval(0.0)),
+        Key("checkpoint_wall_interval", FLOAT, 0.0, "Wall-clock time between "
+            "checkpoints; 0 = none.", "s", interval(0.0)),
+        Key("checkpoints_kept", INT, 2, "How many of the newest checkpoints are kept.",
+            check=interval(1, 1000)),
     )),
     Table("probes", "Named sample points, in file order; default none.",
           entry=Key("<name>", PAIR, REQUIRED, "Probe position `[x, y]`.", "m",
@@ -770,7 +828,10 @@ def _build(values: dict[str, Any], source: str, text: str,
         output=OutputSpec(float(v["output.interval"]),
                           float(v["output.timeseries_interval"]),
                           bool(v["output.particles"]), bool(v["output.grid"]),
-                          float(v["output.progress_interval"])),
+                          float(v["output.progress_interval"]),
+                          float(v["output.checkpoint_interval"]),
+                          float(v["output.checkpoint_wall_interval"]),
+                          int(v["output.checkpoints_kept"])),
         probes=tuple(probes),
         pressure=PressureSpec(options),
         source=source,
@@ -856,6 +917,69 @@ def _loads(text: str, source: str) -> dict:
         raise CaseError(source, line, f"TOML syntax error: {msg}") from None
 
 
+def _thinnest_block(data: dict) -> float | None:
+    """The smaller side (m) of the thinnest fluid block in raw case data, None if the
+    blocks are not (yet) well formed: validation then reports them."""
+    blocks = _lookup(data, "fluid.blocks")
+    sizes = []
+    if not isinstance(blocks, list) or not blocks:
+        return None
+    for b in blocks:
+        if not isinstance(b, dict):
+            return None
+        for axis in ("x", "y"):
+            r = b.get(axis)
+            if not (isinstance(r, list) and len(r) == 2 and all(_is_number(c) for c in r)):
+                return None
+            sizes.append(float(r[1]) - float(r[0]))
+    d = min(sizes)
+    return d if d > 0.0 and math.isfinite(d) else None
+
+
+def _apply_preset(data: dict) -> tuple[str, tuple[tuple[str, Any], ...]]:
+    """Fill the keys a preset supplies where the raw case data leaves them out.
+
+    Returns the preset name ("" for none) and the (dotted key, value) pairs it set.
+    A key the case (or an override) gives always wins; the time step is the preset's
+    only when the case gives neither time.dt nor time.cfl.
+    """
+    name = data.get("preset", "")
+    if name == "" or not isinstance(name, str) or name not in PRESETS:
+        return "", ()  # no preset, or a bad value that the key pass reports
+    ps = PRESETS[name]
+    applied: list[tuple[str, Any]] = []
+
+    def table(path: str) -> dict | None:
+        t = data.setdefault(path, {})
+        return t if isinstance(t, dict) else None
+
+    grid = table("grid")
+    if grid is not None and "cell_size" not in grid:
+        thinnest = _thinnest_block(data)
+        tank = data.get("tank")
+        width = tank.get("width") if isinstance(tank, dict) else None
+        if thinnest is not None and _is_number(width) and width > 0:
+            # snap h so that the tank width holds a whole number of cells
+            n = max(1, round(float(width) / (thinnest / ps.resolution)))
+            h = float(width) / n
+            grid["cell_size"] = h
+            applied.append(("grid.cell_size", h))
+    t = table("time")
+    if t is not None and "dt" not in t and "cfl" not in t:
+        t["cfl"] = ps.cfl
+        applied.append(("time.cfl", ps.cfl))
+        if "dt_max" not in t:
+            t["dt_max"] = ps.dt_max
+            applied.append(("time.dt_max", ps.dt_max))
+    m = table("method")
+    if m is not None:
+        for key in ("alpha", "beta"):
+            if key not in m:
+                m[key] = getattr(ps, key)
+                applied.append((f"method.{key}", getattr(ps, key)))
+    return name, tuple(applied)
+
+
 def parse_case(text: str, source: str = "<string>", overrides: Sequence[str] = ()) -> Case:
     """Parse and validate a case from TOML `text`; `source` names it in messages.
 
@@ -867,7 +991,18 @@ def parse_case(text: str, source: str = "<string>", overrides: Sequence[str] = (
         raise CaseError(_SET, overrides, "expected a sequence of KEY=VALUE strings")
     ov = tuple(overrides)
     apply_overrides(data, ov)
-    return _build(_validate(data, source), source, text, ov)
+    preset, applied = _apply_preset(data)
+    try:
+        case = _build(_validate(data, source), source, text, ov)
+    except CaseError as e:
+        set_by_preset = dict(applied)
+        if e.key in set_by_preset:
+            raise CaseError(e.key, e.value, f"{e.allowed} (set by preset = \"{preset}\"; "
+                            f"give {e.key} in the case)") from None
+        raise
+    if not preset:
+        return case
+    return dataclasses.replace(case, preset=preset, preset_values=applied)
 
 
 def load_case(path: str | Path, overrides: Sequence[str] = ()) -> Case:
@@ -967,6 +1102,19 @@ def schema_markdown() -> str:
         if rows:
             out.append("| key | type | default | allowed | meaning |\n|---|---|---|---|---|\n"
                        + "\n".join(rows) + "\n")
+    out.append("## Presets (`preset = \"...\"`)\n")
+    out.append("Each preset supplies only the keys the case leaves out (an override counts "
+               "as given). `resolution` is the number of cells across the thinnest initial "
+               "fluid block (its smaller side), snapped so that the tank width holds whole "
+               "cells; the time step keys apply only when the case gives neither `time.dt` "
+               "nor `time.cfl`. How they were chosen, with their measured cost and error: "
+               "[study.md](study.md).\n")
+    out.append("| preset | resolution (cells) | time.cfl | time.dt_max (s) | method.alpha | "
+               "method.beta | measured |\n|---|---|---|---|---|---|---|\n" + "\n".join(
+                   "| " + " | ".join(_cell(c) for c in (
+                       f"`{n}`", str(ps.resolution), _num(ps.cfl), _num(ps.dt_max),
+                       _num(ps.alpha), _num(ps.beta), ps.summary)) + " |"
+                   for n, ps in PRESETS.items()) + "\n")
     return "\n".join(out)
 
 

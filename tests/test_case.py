@@ -14,6 +14,7 @@ import pytest
 
 from gimp_par.case import (
     PETSC_DEFAULTS,
+    PRESETS,
     Block,
     Case,
     apply_overrides,
@@ -541,3 +542,63 @@ def test_doc_covers_every_key():
                 "`dt_min`", "`timeseries_interval`", "[[fluid.blocks]]", "ksp_type=cg",
                 "pc_type=gamg", "ksp_rtol=1e-8", "time.cfl=X"):
         assert key in doc, key
+
+
+# ------------------------------------------------------------------ presets
+PRESET_BASE = """\
+preset = "{name}"
+[tank]
+width = 0.584
+height = 0.584
+[[fluid.blocks]]
+x = [0.0, 0.146]
+y = [0.0, 0.292]
+[time]
+end = 0.4
+"""
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_preset_fills_what_the_case_leaves_out(name):
+    ps = PRESETS[name]
+    c = parse_case(PRESET_BASE.format(name=name))
+    assert c.preset == name
+    assert c.nx_cells == 4 * ps.resolution  # a/h = resolution: 0.584 m = 4 a
+    assert c.grid.cell_size == pytest.approx(0.146 / ps.resolution, rel=1e-12)
+    assert c.particles.spacing == c.grid.cell_size
+    assert (c.time.cfl, c.time.dt, c.time.dt_max) == (ps.cfl, None, ps.dt_max)
+    assert (c.method.alpha, c.method.beta) == (ps.alpha, ps.beta)
+    assert dict(c.preset_values) == {
+        "grid.cell_size": c.grid.cell_size, "time.cfl": ps.cfl, "time.dt_max": ps.dt_max,
+        "method.alpha": ps.alpha, "method.beta": ps.beta,
+    }
+
+
+def test_case_keys_and_overrides_win_over_the_preset():
+    text = PRESET_BASE.format(name="fast") + "dt = 1e-4\n[grid]\ncell_size = 0.00365\n"
+    c = parse_case(text, overrides=["method.beta=0.5"])
+    assert c.grid.cell_size == 0.00365 and c.time.dt == 1e-4 and c.time.cfl is None
+    assert c.time.dt_max == 1e-3  # the schema default: the preset's step keys need no dt/cfl
+    assert c.method.beta == 0.5 and c.method.alpha == PRESETS["fast"].alpha
+    assert dict(c.preset_values) == {"method.alpha": PRESETS["fast"].alpha}
+    # a preset chosen on the command line
+    c = parse_case(PRESET_BASE.format(name="fast"), overrides=["preset=accurate"])
+    assert c.preset == "accurate" and c.nx_cells == 4 * PRESETS["accurate"].resolution
+    # no preset: nothing is filled in
+    assert parse(extra="").preset == "" and parse(extra="").preset_values == ()
+
+
+def test_preset_errors_name_the_key():
+    e = error(PRESET_BASE.format(name="quick"))
+    assert e.key == "preset" and '"fast"' in str(e)
+    e = error(PRESET_BASE.format(name="fast").replace("height = 0.584", "height = 0.5"))
+    assert e.key == "grid.cell_size" and 'set by preset = "fast"' in str(e)
+    # blocks that cannot be read leave the cell size unset: a clear required-key error
+    e = error(PRESET_BASE.format(name="fast").replace("x = [0.0, 0.146]", 'x = "wide"'))
+    assert e.key in ("grid.cell_size", "fluid.blocks[0].x")
+
+
+def test_preset_case_file():
+    c = load_case(CASES / "dam_break_preset.toml")
+    assert c.preset == "balanced" and (c.nx_cells, c.ny_cells) == (160, 160)
+    assert c.time.cfl == PRESETS["balanced"].cfl and c.time.dt is None
