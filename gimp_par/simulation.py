@@ -371,7 +371,9 @@ class Simulation:
         while lp.next_checkpoint <= lp.t + eps:
             lp.next_checkpoint += ck_dt if ck_dt > 0 else math.inf
         t0 = time.perf_counter()
-        path = self.checkpoint_writer(self)
+        written: list[str] = []
+        self._guarded("checkpoint", lambda: written.append(self.checkpoint_writer(self)))
+        path = written[0]
         self.stepper.timers.add("checkpoint", t0)
         if ck_wall > 0:
             self._next_wall_checkpoint = time.perf_counter() + ck_wall
@@ -444,7 +446,7 @@ class Simulation:
             self.last_row = row
             self._check_energy(row)
             if out is not None:
-                out.append_timeseries(row)
+                self._guarded("time series", lambda: out.append_timeseries(row))
             while lp.next_timeseries <= lp.t + eps:
                 lp.next_timeseries += ts_dt
             t0 = timers.add("diagnostics", t0)
@@ -454,11 +456,29 @@ class Simulation:
                 parts = {}
             if not self.case.output.grid:
                 grid = {}
-            out.write_snapshot(lp.snapshot_index, lp.t, lp.step, parts, grid)
+            self._guarded(f"snapshot {lp.snapshot_index}", lambda: out.write_snapshot(
+                lp.snapshot_index, lp.t, lp.step, parts, grid))
             timers.add("output", t0)
             lp.snapshot_index += 1
             while lp.next_snapshot <= lp.t + eps:
                 lp.next_snapshot += snap_dt
+
+    def _guarded(self, what: str, write: Callable[[], object]) -> None:
+        """Run an output `write` (collective); a failed write on any rank (disk full, the
+        directory gone) stops every rank with SimulationError("output_failed")."""
+        err = ""
+        try:
+            write()
+        except (OSError, RuntimeError) as e:
+            err = f"{type(e).__name__}: {e}"
+        errors = self.comm.allgather(err)
+        failed = [f"rank {r}: {m}" for r, m in enumerate(errors) if m]
+        if failed:
+            raise SimulationError(
+                "output_failed",
+                f"writing the {what} failed ({failed[0]}); the files written before stay "
+                "complete (snapshots and checkpoints are renamed only when whole)",
+            )
 
     def phase_times(self) -> dict[str, float]:
         """Wall time per phase (s), the maximum over ranks."""

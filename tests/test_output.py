@@ -362,3 +362,44 @@ def test_prepare_run_dir(comm, shared_dir):
     for bad in (shared_dir / "a_file", shared_dir / "a_file" / "sub"):
         with pytest.raises(CaseError, match="cannot create/write"):
             prepare_run_dir(comm, bad, overwrite=True)
+
+
+def test_a_failed_write_stops_every_rank_and_keeps_earlier_snapshots(comm, shared_dir):
+    """The snapshot directory disappears mid-run (as on a full or lost file system): the
+    run stops on every rank with output_failed; the snapshots written before stay whole."""
+    import shutil
+
+    from gimp_par.case import load_case
+    from gimp_par.errors import SimulationError
+    from gimp_par.output import RunOutput
+    from gimp_par.simulation import Simulation
+
+    root = Path(__file__).resolve().parent.parent
+    case = load_case(root / "cases/dam_break_cfl.toml", [
+        "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.2",
+        "output.interval=0.05", "output.timeseries_interval=0.01"])
+
+    class Sabotaged(RunOutput):
+        def write_snapshot(self, index, *args, **kw):  # type: ignore[no-untyped-def]
+            if index == 2 and self.comm.rank == 0:
+                snaps = self.run_dir / "snapshots"
+                shutil.move(snaps, self.run_dir / "snapshots_moved")
+                snaps.write_text("not a directory")
+            self.comm.barrier()
+            return super().write_snapshot(index, *args, **kw)
+
+    run_dir = shared_dir / "run"
+    sim = Simulation(case, comm)
+    sim.output = Sabotaged(comm, run_dir, case.source_text, {"ranks": comm.size},
+                           case.nx_cells, case.ny_cells, case.grid.cell_size)
+    with pytest.raises(SimulationError, match="output_failed: writing the snapshot 2"):
+        sim.run(progress=False)
+    sim.destroy()
+
+    def check() -> None:
+        kept = sorted((run_dir / "snapshots_moved").glob("snap_*.h5"))
+        assert [p.name for p in kept] == ["snap_000000.h5", "snap_000001.h5"]
+        for p in kept:
+            assert read_snapshot(p)["particles"]["x"].size == case.n_particles
+
+    on_root(comm, check)
