@@ -4,8 +4,8 @@
 #   sbatch --ntasks=64 jobs/run_slurm.sh cases/dam_break.toml runs/dam_break [--set ...]
 #
 # Slurm sends SIGTERM (here 120 s before the limit, --signal) to the tasks: gimp_par
-# finishes its step, writes checkpoints/ckpt_<step>.h5 and exits with code 4; this script
-# then requeues the job, and the next start continues with --restart latest.
+# finishes its step, writes checkpoints/ckpt_<step>.h5, records "stopped" in run.json
+# and exits with code 4; this script then requeues the job, and the next start continues with --restart latest.
 # Edit the #SBATCH lines (partition, account, time) for your cluster; the environment
 # is the project's .venv (bash scripts/bootstrap.sh on the cluster, or module-provided
 # MPI/PETSc with the same Python packages).
@@ -30,8 +30,10 @@ fi
 echo "+ $launcher $py -m gimp_par ${args[*]}"
 $launcher "$py" -m gimp_par "${args[@]}"
 code=$?
-if [ "$code" = 4 ] && [ -n "${SLURM_JOB_ID:-}" ]; then
-  echo "gimp_par stopped with a checkpoint (exit 4): requeueing job $SLURM_JOB_ID"
+# gimp_par exits with 4 after the checkpoint; the launcher, itself signalled, may report
+# another code, so run.json's status is what decides
+if grep -q '"status": "stopped"' "$run_dir/run.json" 2>/dev/null && [ -n "${SLURM_JOB_ID:-}" ]; then
+  echo "gimp_par stopped with a checkpoint: requeueing job $SLURM_JOB_ID"
   scontrol requeue "$SLURM_JOB_ID"
 fi
 exit "$code"

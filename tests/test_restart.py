@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -72,15 +73,23 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def start_and_kill_after_first_checkpoint(out: Path, sig: int) -> subprocess.Popen:
-    """Start the 2-rank run, wait for its first complete checkpoint, send `sig`."""
+    """Start the 2-rank run and send `sig`: SIGKILL once its first checkpoint is complete,
+    another signal as soon as the time loop runs (its first time-series row)."""
     proc = subprocess.Popen(command([*CASE, "--out", str(out)], 2), env=env(), cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     deadline = time.monotonic() + 120
-    while not list((out / "checkpoints").glob("ckpt_*.h5")):
+
+    def ready() -> bool:
+        if sig == signal.SIGKILL:
+            return bool(list((out / "checkpoints").glob("ckpt_*.h5")))
+        ts = out / "timeseries.csv"
+        return ts.is_file() and len(ts.read_text().splitlines()) >= 2
+
+    while not ready():
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "no checkpoint within 120 s"
-        time.sleep(0.02)
+        assert time.monotonic() < deadline, "not ready within 120 s"
+        time.sleep(0.01)
     if sig == signal.SIGKILL:
         os.killpg(proc.pid, signal.SIGKILL)  # the whole job, as a node failure would
     else:
@@ -114,9 +123,11 @@ def test_sigterm_stops_cleanly_with_a_checkpoint_and_restart_matches(
     proc = start_and_kill_after_first_checkpoint(out, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     info = json.loads((out / "run.json").read_text())
-    if proc.returncode == 0:  # the run had already finished: nothing to check here
-        pytest.skip("the run ended before the signal arrived")
-    assert proc.returncode == 4, err
+    # every rank exits with 4; MPICH's mpiexec, itself signalled, may report 0 instead,
+    # so run.json is what job scripts check (jobs/run_slurm.sh)
+    assert proc.returncode in (0, 4), err
+    stop = re.search(r"stopped by signal 15 at t = \S+ s, step (\d+)", err)
+    assert stop and int(stop.group(1)) % 50 == 0 and int(stop.group(1)) < 400, err
     assert info["status"] == "stopped" and "checkpoint" in info["message"], info
     res = run(["--restart", str(out), "--quiet"])
     assert res.returncode == 0, res.stderr
