@@ -106,6 +106,14 @@ class Block:
     y1: float
     u: float = 0.0
     v: float = 0.0
+    amplitude: float = 0.0  # m: the top is y1 + amplitude cos(2 pi (x - x0) / wavelength + phase)
+    wavelength: float = 0.0  # m (used when amplitude > 0)
+    phase: float = 0.0  # rad
+
+    @property
+    def y_max(self) -> float:
+        """Highest point of the block (m)."""
+        return self.y1 + self.amplitude
 
     def lattice_range(self, spacing: float) -> tuple[int, int, int, int]:
         """`(k0, k1, m0, m1)`: the lattice centres `((k + 1/2) s, (m + 1/2) s)` in the block.
@@ -118,13 +126,29 @@ class Block:
         k0 = math.ceil((self.x0 + tol) / s - 0.5)
         k1 = math.floor((self.x1 - tol) / s - 0.5) + 1
         m0 = math.ceil((self.y0 + tol) / s - 0.5)
-        m1 = math.floor((self.y1 - tol) / s - 0.5) + 1
+        m1 = math.floor((self.y_max - tol) / s - 0.5) + 1
         return k0, k1, m0, m1
+
+    def inside(self, xs: Any, ys: Any, spacing: float) -> Any:
+        """Which lattice centres of the bounding box lie below the (wavy) top (numpy)."""
+        import numpy as np
+
+        if self.amplitude == 0.0:
+            return np.ones(np.broadcast(xs, ys).shape, dtype=bool)
+        top = self.y1 + self.amplitude * np.cos(
+            2.0 * math.pi * (np.asarray(xs) - self.x0) / self.wavelength + self.phase)
+        return np.asarray(ys) < top - 1e-9 * spacing
 
     def n_particles(self, spacing: float) -> int:
         """Number of lattice points (particles) in the block."""
+        import numpy as np
+
         k0, k1, m0, m1 = self.lattice_range(spacing)
-        return max(0, k1 - k0) * max(0, m1 - m0)
+        if self.amplitude == 0.0 or k1 <= k0 or m1 <= m0:
+            return max(0, k1 - k0) * max(0, m1 - m0)
+        xs = (np.arange(k0, k1) + 0.5) * spacing
+        ys = (np.arange(m0, m1) + 0.5) * spacing
+        return int(self.inside(xs[None, :], ys[:, None], spacing).sum())
 
 
 @dataclass(frozen=True, slots=True)
@@ -530,6 +554,13 @@ SCHEMA: tuple[Table, ...] = (
             note="inside [0, tank.height]"),
         Key("velocity", PAIR, (0.0, 0.0), "Initial velocity `[u, v]`.", "m/s",
             each_abs_le(1000.0)),
+        Key("surface_amplitude", FLOAT, 0.0, "A wavy top: `y1 + A cos(2 pi (x - x0) / "
+            "wavelength + phase)` (e.g. a standing wave); 0 = flat.", "m", interval(0.0),
+            note="y0 < y1 - A, y1 + A <= tank.height"),
+        Key("surface_wavelength", FLOAT, 0.0, "Wavelength of the wavy top.", "m",
+            interval(0.0), note="> 0 when surface_amplitude > 0"),
+        Key("surface_phase", FLOAT, 0.0, "Phase of the wavy top.", "rad",
+            interval(-10.0, 10.0)),
     ), required=True, array=True),
     Table("physics", "Body force.", (
         Key("gravity", PAIR, (0.0, -9.8), "Gravity `[gx, gy]`.", "m/s^2",
@@ -765,14 +796,25 @@ def _build(values: dict[str, Any], source: str, text: str,
             if lo < -tol or hi > size + tol:
                 raise CaseError(f"fluid.blocks[{i}].{axis}", [lo, hi], "must lie inside the "
                                 f"tank, 0 <= {axis}0 < {axis}1 <= tank.{name} = {size!r}")
-        block = Block(x0, x1, y0, y1, u, w)
+        amp, lam = float(b["surface_amplitude"]), float(b["surface_wavelength"])
+        if amp > 0.0:
+            if not lam > 0.0:
+                raise CaseError(f"fluid.blocks[{i}].surface_wavelength", lam,
+                                "must be > 0 when surface_amplitude > 0")
+            if not y1 - amp > y0:
+                raise CaseError(f"fluid.blocks[{i}].surface_amplitude", amp,
+                                f"must be < y1 - y0 = {y1 - y0!r} (the trough above y0)")
+            if y1 + amp > height + tol:
+                raise CaseError(f"fluid.blocks[{i}].surface_amplitude", amp,
+                                f"the crest y1 + A = {y1 + amp!r} must be <= tank.height")
+        block = Block(x0, x1, y0, y1, u, w, amp, lam, float(b["surface_phase"]))
         if block.n_particles(s) == 0:
             raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
                             "contains no particle lattice point; particle centres are at "
                             f"(k + 1/2) * spacing = (k + 1/2) * {s!r} from the tank origin")
         for j, o in enumerate(blocks):
             ox = min(x1, o.x1) - max(x0, o.x0)
-            oy = min(y1, o.y1) - max(y0, o.y0)
+            oy = min(block.y_max, o.y_max) - max(y0, o.y0)
             if ox > tol and oy > tol:
                 raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
                                 f"overlaps fluid.blocks[{j}] (x = [{o.x0!r}, {o.x1!r}], "

@@ -34,6 +34,9 @@ class BlockSeed:
     u: float = 0.0
     v: float = 0.0
     mat: int = 0
+    amplitude: float = 0.0  # m: wavy top y1 + amplitude cos(2 pi (x - x0) / wavelength + phase)
+    wavelength: float = 0.0  # m
+    phase: float = 0.0  # rad
 
 
 class Particles:
@@ -123,7 +126,7 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
         k0 = math.ceil((b.x0 + tol) / s - 0.5)
         k1 = math.floor((b.x1 - tol) / s - 0.5) + 1
         m0 = math.ceil((b.y0 + tol) / s - 0.5)
-        m1 = math.floor((b.y1 - tol) / s - 0.5) + 1
+        m1 = math.floor((b.y1 + b.amplitude - tol) / s - 0.5) + 1
         nk, nm = max(0, k1 - k0), max(0, m1 - m0)
         # lattice columns/rows whose centres lie in this rank's cells
         kk = np.arange(k0, k1)
@@ -135,6 +138,12 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
         if kin.size and min_.size:
             K, M = np.meshgrid(kin, min_)
             K, M = K.ravel(), M.ravel()
+            if b.amplitude > 0.0:  # below the wavy top only (ids stay those of the box)
+                top = b.y1 + b.amplitude * np.cos(
+                    2.0 * math.pi * ((K + 0.5) * s - b.x0) / b.wavelength + b.phase)
+                below = (M + 0.5) * s < top - tol
+                K, M = K[below], M[below]
+        if kin.size and min_.size and K.size:
             cnt = K.size
             floats = np.zeros((cnt, len(FLOAT_FIELDS)))
             floats[:, 0] = (K + 0.5) * s

@@ -83,7 +83,10 @@ class Simulation:
         self.grid = Grid(
             comm, case.nx_cells, case.ny_cells, h, wall_flags, ghost_width_for(h, sph_radius)
         )
-        blocks = [BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v) for b in case.fluid.blocks]
+        blocks = [
+            BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase)
+            for b in case.fluid.blocks
+        ]
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
         self.exchanger = Exchanger(self.grid)
         push_options(case.pressure.petsc_options)

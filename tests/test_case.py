@@ -602,3 +602,27 @@ def test_preset_case_file():
     c = load_case(CASES / "dam_break_preset.toml")
     assert c.preset == "balanced" and (c.nx_cells, c.ny_cells) == (160, 160)
     assert c.time.cfl == PRESETS["balanced"].cfl and c.time.dt is None
+
+
+@pytest.mark.parametrize(("extra", "key"), [
+    ("surface_amplitude = 0.01\n", "fluid.blocks[0].surface_wavelength"),
+    ("surface_amplitude = 0.05\nsurface_wavelength = 0.1\n", "fluid.blocks[0].surface_amplitude"),
+    ("surface_amplitude = -0.01\n", "fluid.blocks[0].surface_amplitude"),
+])
+def test_wavy_block_errors(extra, key):
+    text = MINIMAL.replace("y = [0, 0.04]\n", "y = [0, 0.04]\n" + extra)
+    e = error(text)
+    assert e.key == key
+
+
+def test_wavy_block_counts_particles_below_the_top():
+    text = MINIMAL.replace("y = [0, 0.04]\n",
+                           "y = [0, 0.04]\nsurface_amplitude = 0.01\nsurface_wavelength = 0.1\n")
+    c = parse_case(text)
+    b = c.fluid.blocks[0]
+    assert (b.amplitude, b.wavelength, b.y_max) == (0.01, 0.1, 0.05)
+    # 5 columns at x = 0.005 ... 0.045: tops 0.04 + 0.01 cos(2 pi x / 0.1)
+    import numpy as np
+    xs = (np.arange(5) + 0.5) * 0.01
+    tops = 0.04 + 0.01 * np.cos(2 * np.pi * xs / 0.1)
+    assert c.n_particles == int(sum(np.sum((np.arange(5) + 0.5) * 0.01 < t) for t in tops))
