@@ -109,6 +109,7 @@ class Block:
     amplitude: float = 0.0  # m: the top is y1 + amplitude cos(2 pi (x - x0) / wavelength + phase)
     wavelength: float = 0.0  # m (used when amplitude > 0)
     phase: float = 0.0  # rad
+    omega: float = 0.0  # rad/s: rigid rotation about the block's centre, added to (u, v)
 
     @property
     def y_max(self) -> float:
@@ -561,6 +562,9 @@ SCHEMA: tuple[Table, ...] = (
             interval(0.0), note="> 0 when surface_amplitude > 0"),
         Key("surface_phase", FLOAT, 0.0, "Phase of the wavy top.", "rad",
             interval(-10.0, 10.0)),
+        Key("angular_velocity", FLOAT, 0.0, "An initial rigid rotation about the block's "
+            "centre `((x0 + x1)/2, (y0 + y1)/2)`, counter-clockwise, added to `velocity`: "
+            "`u -= omega (y - yc)`, `v += omega (x - xc)`.", "rad/s", interval(-1000.0, 1000.0)),
     ), required=True, array=True),
     Table("physics", "Body force.", (
         Key("gravity", PAIR, (0.0, -9.8), "Gravity `[gx, gy]`.", "m/s^2",
@@ -807,7 +811,8 @@ def _build(values: dict[str, Any], source: str, text: str,
             if y1 + amp > height + tol:
                 raise CaseError(f"fluid.blocks[{i}].surface_amplitude", amp,
                                 f"the crest y1 + A = {y1 + amp!r} must be <= tank.height")
-        block = Block(x0, x1, y0, y1, u, w, amp, lam, float(b["surface_phase"]))
+        block = Block(x0, x1, y0, y1, u, w, amp, lam, float(b["surface_phase"]),
+                      float(b["angular_velocity"]))
         if block.n_particles(s) == 0:
             raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
                             "contains no particle lattice point; particle centres are at "

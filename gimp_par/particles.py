@@ -37,6 +37,7 @@ class BlockSeed:
     amplitude: float = 0.0  # m: wavy top y1 + amplitude cos(2 pi (x - x0) / wavelength + phase)
     wavelength: float = 0.0  # m
     phase: float = 0.0  # rad
+    omega: float = 0.0  # rad/s: rigid rotation about the block's centre
 
 
 class Particles:
@@ -148,8 +149,8 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
             floats = np.zeros((cnt, len(FLOAT_FIELDS)))
             floats[:, 0] = (K + 0.5) * s
             floats[:, 1] = (M + 0.5) * s
-            floats[:, 2] = b.u
-            floats[:, 3] = b.v
+            floats[:, 2] = b.u - b.omega * (floats[:, 1] - 0.5 * (b.y0 + b.y1))
+            floats[:, 3] = b.v + b.omega * (floats[:, 0] - 0.5 * (b.x0 + b.x1))
             floats[:, 5] = density * s * s
             floats[:, 6] = s * s
             ints = np.zeros((cnt, 2), np.int64)

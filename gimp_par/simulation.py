@@ -84,7 +84,8 @@ class Simulation:
             comm, case.nx_cells, case.ny_cells, h, wall_flags, ghost_width_for(h, sph_radius)
         )
         blocks = [
-            BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase)
+            BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
+                      b.omega)
             for b in case.fluid.blocks
         ]
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)

@@ -66,3 +66,56 @@ def test_free_fall_centre_of_mass(comm: MPI.Comm) -> None:
 def test_checks_command_line(tmp_path) -> None:
     assert checks.main(["standing_wave", str(tmp_path)]) == 2  # not a run directory
     assert checks.main(["bogus", str(tmp_path)]) == 2
+
+
+SPIN = """
+name = "spin"
+[tank]
+width = 0.3
+height = 0.3
+[tank.walls]
+top = "free-slip"
+[grid]
+cell_size = 0.005
+[[fluid.blocks]]
+x = [0.1, 0.2]
+y = [0.1, 0.2]
+angular_velocity = 10.0
+[physics]
+gravity = [0.0, 0.0]
+[time]
+end = 0.1
+cfl = 0.5
+[output]
+timeseries_interval = 0.01
+"""
+
+
+def test_spinning_block_keeps_its_angular_momentum_with_pure_flip(comm: MPI.Comm) -> None:
+    """A block seeded in rigid rotation (10 rad/s), no gravity, MPM only (beta = 1) with
+    alpha = 1: angular momentum kept to 3% and kinetic energy to 5% over 0.1 s (measured
+    98.9% and 97.4%). The default blend gains energy here (docs/validation.md)."""
+    from helpers import Rows
+
+    from gimp_par.case import parse_case
+    from gimp_par.simulation import Simulation
+
+    case = parse_case(SPIN, "spin.toml", ["method.beta=1", "method.alpha=1"])
+    sim = Simulation(case, comm, Rows())
+    p = sim.parts
+    assert np.allclose(p.u, -10.0 * (p.y - 0.15)) and np.allclose(p.v, 10.0 * (p.x - 0.15))
+
+    def moments() -> tuple[float, float]:
+        m, x, y, u, v = p.mass, p.x, p.y, p.u, p.v
+        tot = comm.allreduce(np.array([m.sum(), (m * x).sum(), (m * y).sum()]))
+        xc, yc = tot[1] / tot[0], tot[2] / tot[0]
+        ang = comm.allreduce(float(np.sum(m * ((x - xc) * v - (y - yc) * u))))
+        ke = comm.allreduce(float(0.5 * np.sum(m * (u * u + v * v))))
+        return ang, ke
+
+    l0, k0 = moments()
+    sim.run(progress=False)
+    l1, k1 = moments()
+    assert l1 == pytest.approx(l0, rel=0.03)
+    assert k1 <= 1.0 * k0 and k1 >= 0.95 * k0
+    sim.destroy()
