@@ -149,6 +149,22 @@ class Stepper:
             alpha, out_u, out_v,
         )
 
+    def _gauge_closed(self, state: np.ndarray) -> None:
+        """Pressure gauge of a closed tank (the solve fixes no level; docs/method.md):
+        the light phase's hydrostatic pressure is set to 0 on average, as the open side
+        does in an open tank; a tank without light phase gauges its smallest particle
+        pressure to 0. Collective."""
+        p, ph, comm = self.parts, self.phys, self.grid.comm
+        eps_rho = ph.air_density_ratio * ph.rho0
+        total, count = light_phase_level(state, self.grid, eps_rho, ph.gravity)
+        glob = comm.allreduce(np.array([total, float(count)]))
+        if glob[1] > 0:
+            gx_, gy_ = ph.gravity
+            p.p[:] -= glob[0] / glob[1] + eps_rho * (gx_ * p.x + gy_ * p.y)
+        else:
+            local_min = float(p.p.min()) if p.n else math.inf
+            p.p[:] -= comm.allreduce(local_min, op=MPI.MIN)
+
     def step(self, dt: float) -> StepResult:
         """Advance by dt (s). Collective."""
         g, p, ph, T = self.grid, self.parts, self.phys, self.timers
@@ -193,10 +209,7 @@ class Stepper:
                 gx_, gy_ = ph.gravity
                 p.p[:] -= eps_rho * (self.light_ref + gx_ * p.x + gy_ * p.y)
             else:
-                # a closed tank fixes no pressure level (the solve removes the constant):
-                # gauge the smallest particle pressure to 0, as at a free surface
-                local_min = float(p.p.min()) if n else math.inf
-                p.p[:] -= self.grid.comm.allreduce(local_min, op=MPI.MIN)
+                self._gauge_closed(state)
             t0 = T.add("sph", t0)
             allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
             t0 = T.add("ghosts", t0)
@@ -301,6 +314,23 @@ class Stepper:
         lost = self.exchanger.migrate(p)
         T.add("migration", t0)
         return StepResult(stats, min_dist, bad, lost, removed)
+
+
+def light_phase_level(state: np.ndarray, grid: Grid, eps_rho: float,
+                      gravity: tuple[float, float]) -> tuple[float, int]:
+    """Sum over this rank's owned cells without particle mass (the light phase) of
+    `p_c - eps_rho g.x_c` (Pa), and their count: the light phase's hydrostatic level."""
+    oc, (gi0, gj0), h = grid.owned_cells, grid.origin, grid.h
+    jl = slice(oc.j0 - gj0, oc.j1 - gj0)
+    il = slice(oc.i0 - gi0, oc.i1 - gi0)
+    empty = ~(state[jl, il, gimp.S_MC] > 0.0)
+    if not empty.any():
+        return 0.0, 0
+    xc = (np.arange(oc.i0, oc.i1) + 0.5) * h
+    yc = (np.arange(oc.j0, oc.j1) + 0.5) * h
+    pot = gravity[0] * xc[None, :] + gravity[1] * yc[:, None]
+    level = state[jl, il, gimp.S_P] - eps_rho * pot
+    return float(level[empty].sum()), int(empty.sum())
 
 
 def light_phase_reference(grid: Grid, gravity: tuple[float, float]) -> float | None:

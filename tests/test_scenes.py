@@ -91,16 +91,22 @@ timeseries_interval = 0.01
 """
 
 
-def test_spinning_block_keeps_its_angular_momentum_with_pure_flip(comm: MPI.Comm) -> None:
-    """A block seeded in rigid rotation (10 rad/s), no gravity, MPM only (beta = 1) with
-    alpha = 1: angular momentum kept to 3% and kinetic energy to 5% over 0.1 s (measured
-    98.9% and 97.4%). The default blend gains energy here (docs/validation.md)."""
+@pytest.mark.parametrize(("overrides", "l_tol", "k_min"), [
+    (["method.beta=1", "method.alpha=1"], 0.03, 0.95),  # measured 98.9%, 97.4%
+    ([], 0.10, 0.70),  # the default blend: measured 94.9%, 80.7%
+])
+def test_spinning_block_keeps_its_angular_momentum(comm: MPI.Comm, overrides, l_tol,
+                                                   k_min) -> None:
+    """A block seeded in rigid rotation (10 rad/s) in a closed tank without gravity: the
+    angular momentum is kept and the kinetic energy never grows over 0.1 s. (With the
+    former closed-tank gauge, the smallest particle pressure set to 0, the default blend
+    gained 7.4% energy in 0.04 s: the rotating block's lowest pressure is at its centre.)"""
     from helpers import Rows
 
     from gimp_par.case import parse_case
     from gimp_par.simulation import Simulation
 
-    case = parse_case(SPIN, "spin.toml", ["method.beta=1", "method.alpha=1"])
+    case = parse_case(SPIN, "spin.toml", overrides)
     sim = Simulation(case, comm, Rows())
     p = sim.parts
     assert np.allclose(p.u, -10.0 * (p.y - 0.15)) and np.allclose(p.v, 10.0 * (p.x - 0.15))
@@ -116,6 +122,6 @@ def test_spinning_block_keeps_its_angular_momentum_with_pure_flip(comm: MPI.Comm
     l0, k0 = moments()
     sim.run(progress=False)
     l1, k1 = moments()
-    assert l1 == pytest.approx(l0, rel=0.03)
-    assert k1 <= 1.0 * k0 and k1 >= 0.95 * k0
+    assert l1 == pytest.approx(l0, rel=l_tol)
+    assert k0 * k_min <= k1 <= k0
     sim.destroy()
