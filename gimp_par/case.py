@@ -153,6 +153,20 @@ class Block:
 
 
 @dataclass(frozen=True, slots=True)
+class Obstacle:
+    """A solid rectangle `[x0, x1] x [y0, y1]` (m) on cell faces: cells [i0, i1) x [j0, j1)."""
+
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    i0: int
+    i1: int
+    j0: int
+    j1: int
+
+
+@dataclass(frozen=True, slots=True)
 class Fluid:
     """Fluid properties: density (kg/m^3), dynamic viscosity (Pa s), initial blocks."""
 
@@ -241,6 +255,7 @@ class Case:
     time: TimeSpec
     output: OutputSpec
     probes: tuple[Probe, ...]
+    obstacles: tuple[Obstacle, ...]
     pressure: PressureSpec
     source: str
     source_text: str
@@ -566,6 +581,14 @@ SCHEMA: tuple[Table, ...] = (
             "centre `((x0 + x1)/2, (y0 + y1)/2)`, counter-clockwise, added to `velocity`: "
             "`u -= omega (y - yc)`, `v += omega (x - xc)`.", "rad/s", interval(-1000.0, 1000.0)),
     ), required=True, array=True),
+    Table("obstacles", "Solid rectangles inside the tank (walls for the grid and the "
+          "particles: zero normal velocity, free slip); default none. Their sides must lie "
+          "on cell faces (to 1e-9 relative) and they must not overlap a fluid block.", (
+        Key("x", PAIR, REQUIRED, "`[x0, x1]`: the obstacle's x range.", "m", INCREASING,
+            note="inside [0, tank.width], multiples of grid.cell_size"),
+        Key("y", PAIR, REQUIRED, "`[y0, y1]`: the obstacle's y range.", "m", INCREASING,
+            note="inside [0, tank.height], multiples of grid.cell_size"),
+    ), array=True),
     Table("physics", "Body force.", (
         Key("gravity", PAIR, (0.0, -9.8), "Gravity `[gx, gy]`.", "m/s^2",
             each_abs_le(1000.0)),
@@ -716,6 +739,9 @@ def _validate(data: dict, source: str) -> dict[str, Any]:
         raw = _lookup(data, table.path)
         where = f"in {table.heading}" if table.path else "at top level"
         if table.array:
+            if (raw is MISSING or raw == []) and not table.required:
+                values[table.path] = []
+                continue
             if raw is MISSING or raw == []:
                 raise CaseError(table.path, MISSING if raw is MISSING else raw,
                                 f"at least one {table.heading} table is required")
@@ -845,6 +871,28 @@ def _build(values: dict[str, Any], source: str, text: str,
     elif dt_min > dt_max:
         raise CaseError("time.dt_min", dt_min, f"must be <= time.dt_max = {dt_max!r}")
 
+    obstacles: list[Obstacle] = []
+    for i, o in enumerate(v.get("obstacles", [])):
+        (ox0, ox1), (oy0, oy1) = o["x"], o["y"]
+        cells = []
+        for axis, lo, hi, size, name in (("x", ox0, ox1, width, "width"),
+                                         ("y", oy0, oy1, height, "height")):
+            if lo < -tol or hi > size + tol:
+                raise CaseError(f"obstacles[{i}].{axis}", [lo, hi], "must lie inside the "
+                                f"tank, 0 <= {axis}0 < {axis}1 <= tank.{name} = {size!r}")
+            for edge in (lo, hi):
+                c = round(edge / h)
+                if abs(edge / h - c) > 1e-9 * max(1.0, abs(edge / h)):
+                    raise CaseError(f"obstacles[{i}].{axis}", [lo, hi], "must lie on cell "
+                                    f"faces: multiples of grid.cell_size = {h!r}")
+                cells.append(c)
+        ob = Obstacle(ox0, ox1, oy0, oy1, *cells)
+        for j, b in enumerate(blocks):
+            if min(ox1, b.x1) - max(ox0, b.x0) > tol and min(oy1, b.y_max) - max(oy0, b.y0) > tol:
+                raise CaseError(f"obstacles[{i}]", {"x": [ox0, ox1], "y": [oy0, oy1]},
+                                f"overlaps fluid.blocks[{j}]")
+        obstacles.append(ob)
+
     probes: list[Probe] = []
     for name, (px, py) in v["probes"]:
         if not (-tol <= px <= width + tol and -tol <= py <= height + tol):
@@ -880,6 +928,7 @@ def _build(values: dict[str, Any], source: str, text: str,
                           float(v["output.checkpoint_wall_interval"]),
                           int(v["output.checkpoints_kept"])),
         probes=tuple(probes),
+        obstacles=tuple(obstacles),
         pressure=PressureSpec(options),
         source=source,
         source_text=text,

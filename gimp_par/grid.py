@@ -59,6 +59,8 @@ class Grid:
         self.nxc, self.nyc, self.h = nxc, nyc, h
         self.wall_flags = np.asarray(wall_flags, dtype=np.int64)
         self.ghost_width = ghost_width
+        # solid obstacles: rows [i0, i1, j0, j1) of cells (set by the simulation)
+        self.obstacles = np.zeros((0, 4), dtype=np.int64)
         pcomm = PETSc.Comm(comm)
         self.cda = PETSc.DMDA().create(
             dim=2,

@@ -151,6 +151,7 @@ class PressureSolver:
             nu,
             g.wall_flags,
             noslip,
+            g.obstacles,
             self.faces,
         )
         return self.faces
@@ -175,6 +176,7 @@ class PressureSolver:
             dt,
             self.rho0,
             g.wall_flags,
+            g.obstacles,
             self.values,
             rhs,
         )
@@ -268,6 +270,7 @@ class PressureSolver:
             g.h,
             dt,
             g.wall_flags,
+            g.obstacles,
             state,
         )
 

@@ -83,6 +83,10 @@ class Simulation:
         self.grid = Grid(
             comm, case.nx_cells, case.ny_cells, h, wall_flags, ghost_width_for(h, sph_radius)
         )
+        if case.obstacles:
+            self.grid.obstacles = np.array(
+                [[o.i0, o.i1, o.j0, o.j1] for o in case.obstacles], dtype=np.int64
+            )
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
                       b.omega)
@@ -129,6 +133,7 @@ class Simulation:
         (on if c.has_gravity else off).append("gravity")
         (on if ph.has_viscosity else off).append("viscosity")
         (on if ph.has_sph else off).append("SPH pressure-gradient correction")
+        (on if c.obstacles else off).append("obstacles")
         return on, off
 
     def setup_warnings(self) -> list[str]:
@@ -486,7 +491,9 @@ class Simulation:
 
     def phase_times(self) -> dict[str, float]:
         """Wall time per phase (s), the maximum over ranks."""
-        names = sorted(self.stepper.timers.seconds)  # the same phases run on every rank
+        # the union over ranks, so that a phase one rank never timed cannot misalign the
+        # reduction (a mismatch would hang or corrupt it)
+        names = sorted(set().union(*self.comm.allgather(list(self.stepper.timers.seconds))))
         vals = np.array([self.stepper.timers.seconds.get(k, 0.0) for k in names])
         self.comm.Allreduce(MPI.IN_PLACE, vals, op=MPI.MAX)
         return dict(zip(names, vals.tolist(), strict=True))

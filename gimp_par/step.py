@@ -25,7 +25,7 @@ from mpi4py import MPI
 
 from gimp_par.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
 from gimp_par.kernels import gimp, poisson, sph
-from gimp_par.kernels.motion import advance_particles, blend_velocities
+from gimp_par.kernels.motion import advance_particles, blend_velocities, keep_out_of_obstacles
 from gimp_par.particles import Exchanger, Particles
 from gimp_par.pressure import PressureSolver, SolveStats
 
@@ -308,6 +308,9 @@ class Stepper:
         removed = advance_particles(
             p.x, p.y, p.u, p.v, n, dt, self.half_width, g.wall_flags, lx, ly, keep
         )
+        if g.obstacles.shape[0]:
+            keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width,
+                                  g.obstacles.astype(np.float64)[:, [0, 1, 2, 3]] * g.h)
         if removed:
             p.keep(keep.copy())
         t0 = T.add("update", t0)

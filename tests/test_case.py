@@ -626,3 +626,21 @@ def test_wavy_block_counts_particles_below_the_top():
     xs = (np.arange(5) + 0.5) * 0.01
     tops = 0.04 + 0.01 * np.cos(2 * np.pi * xs / 0.1)
     assert c.n_particles == int(sum(np.sum((np.arange(5) + 0.5) * 0.01 < t) for t in tops))
+
+
+@pytest.mark.parametrize(("extra", "key", "words"), [
+    ("[[obstacles]]\nx = [0.065, 0.08]\ny = [0, 0.02]\n", "obstacles[0].x", "cell faces"),
+    ("[[obstacles]]\nx = [0.0, 0.02]\ny = [0, 0.02]\n", "obstacles[0]", "overlaps"),
+    ("[[obstacles]]\nx = [0.06, 0.2]\ny = [0, 0.02]\n", "obstacles[0].x", "inside the tank"),
+    ("[[obstacles]]\nx = [0.06, 0.08]\n", "obstacles[0].y", "required"),
+])
+def test_obstacle_errors(extra, key, words):
+    e = error(MINIMAL + extra)
+    assert e.key == key and words in str(e)
+
+
+def test_obstacle_cells():
+    c = parse_case(MINIMAL + "[[obstacles]]\nx = [0.06, 0.08]\ny = [0, 0.02]\n")
+    o = c.obstacles[0]
+    assert (o.i0, o.i1, o.j0, o.j1) == (6, 8, 0, 2)
+    assert parse(extra="").obstacles == ()

@@ -125,3 +125,27 @@ def test_spinning_block_keeps_its_angular_momentum(comm: MPI.Comm, overrides, l_
     assert l1 == pytest.approx(l0, rel=l_tol)
     assert k0 * k_min <= k1 <= k0
     sim.destroy()
+
+
+COARSE_OBSTACLE = [  # a/h = 10; the block on cell faces of h = 14.6 mm: 2 x 3 cells
+    "grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.5",
+    "obstacles[0].x=[0.2774, 0.3066]", "obstacles[0].y=[0.0, 0.0438]",
+    "output.timeseries_interval=0.01",
+]
+
+
+def test_dam_break_over_an_obstacle(comm: MPI.Comm) -> None:
+    """No particle's domain enters the block, mass is kept, and the water passes over the
+    block to the far side (measured at a/h = 10: 38% of the particles beyond it at 0.5 s;
+    at a/h = 40: 42%, docs/validation.md)."""
+    sim, rows = run_case(comm, "cases/dam_break_obstacle.toml", COARSE_OBSTACLE)
+    ob = sim.case.obstacles[0]
+    p, half = sim.parts, 0.5 * sim.case.particles.spacing
+    inside = (p.x > ob.x0 - half + 1e-12) & (p.x < ob.x1 + half - 1e-12) & \
+        (p.y < ob.y1 + half - 1e-12)
+    assert comm.allreduce(int(inside.sum())) == 0
+    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-12)
+    beyond = comm.allreduce(int(np.sum(p.x > ob.x1))) / sim.case.n_particles
+    assert beyond > 0.05
+    assert max(r["ksp_its_max"] for r in rows) <= 100
+    sim.destroy()

@@ -151,3 +151,43 @@ def advance_particles(
         if not k:
             removed += 1
     return removed
+
+
+@nb.njit(cache=True)
+def keep_out_of_obstacles(
+    x: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    n: int,
+    half_width: float,
+    rects: np.ndarray,
+) -> int:
+    """Move every particle whose domain overlaps a solid rectangle (rows x0, x1, y0, y1 in
+    m) to the nearest side of the rectangle grown by half_width, and remove its velocity
+    into that side. Returns the number of particles moved."""
+    moved = 0
+    for a in range(n):
+        for k in range(rects.shape[0]):
+            x0 = rects[k, 0] - half_width
+            x1 = rects[k, 1] + half_width
+            y0 = rects[k, 2] - half_width
+            y1 = rects[k, 3] + half_width
+            if x0 < x[a] < x1 and y0 < y[a] < y1:
+                dl, dr = x[a] - x0, x1 - x[a]
+                db, dt_ = y[a] - y0, y1 - y[a]
+                d = min(dl, dr, db, dt_)
+                if d == dl:
+                    x[a] = x0
+                    u[a] = min(u[a], 0.0)
+                elif d == dr:
+                    x[a] = x1
+                    u[a] = max(u[a], 0.0)
+                elif d == db:
+                    y[a] = y0
+                    v[a] = min(v[a], 0.0)
+                else:
+                    y[a] = y1
+                    v[a] = max(v[a], 0.0)
+                moved += 1
+    return moved

@@ -28,6 +28,27 @@ N_FACE_FIELDS = 8
 
 
 @nb.njit(cache=True)
+def cell_is_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
+    """Whether cell (i, j) lies in one of the obstacles (rows [i0, i1, j0, j1) in cells)."""
+    for k in range(obstacles.shape[0]):
+        if obstacles[k, 0] <= i < obstacles[k, 1] and obstacles[k, 2] <= j < obstacles[k, 3]:
+            return True
+    return False
+
+
+@nb.njit(cache=True)
+def u_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
+    """The u face (i, j), between cells (i-1, j) and (i, j), touches an obstacle."""
+    return cell_is_solid(i - 1, j, obstacles) or cell_is_solid(i, j, obstacles)
+
+
+@nb.njit(cache=True)
+def v_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
+    """The v face (i, j), between cells (i, j-1) and (i, j), touches an obstacle."""
+    return cell_is_solid(i, j - 1, obstacles) or cell_is_solid(i, j, obstacles)
+
+
+@nb.njit(cache=True)
 def _ghost_tangential(value: float, noslip: int) -> float:
     """Mirror value of a tangential velocity across a wall (no-slip: -u, free-slip/open: u)."""
     return -value if noslip == 1 else value
@@ -49,9 +70,12 @@ def face_velocities(
     nu: float,
     walls: np.ndarray,
     noslip: np.ndarray,
+    obstacles: np.ndarray,
     faces: np.ndarray,
 ) -> None:
     """Face densities, velocities after P2G and intermediate velocities v* (local array).
+
+    obstacles: (n, 4) int64 rows [i0, i1, j0, j1) of solid cells; their faces are walls.
 
     acc: summed P2G fields (gny, gnx, 5); prev: last step's state (gny, gnx, 8), whose
     S_UNEW/S_VNEW keep the light phase's velocity (air memory); air_mass = rho_min h^2
@@ -70,7 +94,8 @@ def face_velocities(
                 mom = acc[jl, il, F_PU]
                 m_air = air_mass - m if m < air_mass else 0.0
                 u_old = (mom + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
-                wall = (i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
+                wall = ((i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
+                        or u_face_solid(i, j, obstacles))
                 faces[jl, il, FA_RHO_U] = (m + m_air) / h2
                 if wall:
                     faces[jl, il, FA_UOLD] = mom / m if m > 0.0 else 0.0
@@ -113,7 +138,8 @@ def face_velocities(
                 mom = acc[jl, il, F_PV]
                 m_air = air_mass - m if m < air_mass else 0.0
                 v_old = (mom + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
-                wall = (j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
+                wall = ((j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
+                        or v_face_solid(i, j, obstacles))
                 faces[jl, il, FA_RHO_V] = (m + m_air) / h2
                 if wall:
                     faces[jl, il, FA_VOLD] = mom / m if m > 0.0 else 0.0
@@ -184,6 +210,7 @@ def assemble(
     dt: float,
     rho0: float,
     walls: np.ndarray,
+    obstacles: np.ndarray,
     values: np.ndarray,
     rhs: np.ndarray,
 ) -> None:
@@ -203,6 +230,18 @@ def assemble(
             ke = rho0 / faces[jl, il + 1, FA_RHO_U]
             ks = rho0 / faces[jl, il, FA_RHO_V]
             kn = rho0 / faces[jl + 1, il, FA_RHO_V]
+            solid = False
+            if obstacles.shape[0] > 0:
+                # faces at an obstacle carry no flux; a solid cell's row is p = 0
+                solid = cell_is_solid(i, j, obstacles)
+                if u_face_solid(i, j, obstacles):
+                    kw = 0.0
+                if u_face_solid(i + 1, j, obstacles):
+                    ke = 0.0
+                if v_face_solid(i, j, obstacles):
+                    ks = 0.0
+                if v_face_solid(i, j + 1, obstacles):
+                    kn = 0.0
             diag = 0.0
             # south
             if j > 0:
@@ -234,14 +273,14 @@ def assemble(
                 diag += kn
             elif walls[3] == 0:
                 diag += 2.0 * kn
-            values[cpos] = diag
+            values[cpos] = 1.0 if solid else diag
             div = (
                 faces[jl, il + 1, FA_USTAR]
                 - faces[jl, il, FA_USTAR]
                 + faces[jl + 1, il, FA_VSTAR]
                 - faces[jl, il, FA_VSTAR]
             )
-            rhs[row] = -scale * div
+            rhs[row] = 0.0 if solid else -scale * div
             row += 1
 
 
@@ -263,6 +302,7 @@ def project(
     h: float,
     dt: float,
     walls: np.ndarray,
+    obstacles: np.ndarray,
     state: np.ndarray,
 ) -> None:
     """v_f = v*_f - dt/rho_f (G p)_f on the owned nodes; fill the owned state array.
@@ -277,7 +317,8 @@ def project(
             so = state[j - nj0, i - ni0]
             # u face
             if i <= nxc and j < nyc:
-                wall = (i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
+                wall = ((i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
+                        or u_face_solid(i, j, obstacles))
                 if wall:
                     unew = 0.0
                 else:
@@ -297,7 +338,8 @@ def project(
                 so[S_UW] = 0.0
             # v face
             if i < nxc and j <= nyc:
-                wall = (j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
+                wall = ((j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
+                        or v_face_solid(i, j, obstacles))
                 if wall:
                     vnew = 0.0
                 else:
