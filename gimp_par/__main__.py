@@ -88,6 +88,7 @@ def _install_abort_hook() -> None:
         sys.stderr.write(f"gimp_par: rank {rank} failed, aborting the job:\n{text}")
         sys.stderr.flush()
         _record_abort(rank, exc)
+        time.sleep(0.5)  # let mpiexec forward this rank's message before the abort
         MPI.COMM_WORLD.Abort(EXIT_RUNTIME_FAILURE)
 
     sys.excepthook = hook
