@@ -94,6 +94,8 @@ class Stepper:
         self.phys = physics
         self.timers = Timers()
         self.half_width = 0.5 * physics.spacing
+        # obstacle rectangles in m (x0, x1, y0, y1), once: the grid's are in cells
+        self.obstacle_rects = grid.obstacles.astype(np.float64) * grid.h
         self._work: dict[str, np.ndarray] = {}
         g = grid
         # SPH cell list covering the ghosted region plus the radius
@@ -309,8 +311,7 @@ class Stepper:
             p.x, p.y, p.u, p.v, n, dt, self.half_width, g.wall_flags, lx, ly, keep
         )
         if g.obstacles.shape[0]:
-            keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width,
-                                  g.obstacles.astype(np.float64)[:, [0, 1, 2, 3]] * g.h)
+            keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width, self.obstacle_rects)
         if removed:
             p.keep(keep.copy())
         t0 = T.add("update", t0)
