@@ -38,6 +38,7 @@ PHASES = (
     "p2g", "assembly", "solve", "projection", "g2p", "sph", "ghosts", "update", "migration"
 )
 BENCH_END_TIME = 1.0e3  # s, time.end of the named cases: the step count ends the run
+BENCH_ENERGY_GROWTH = 0.05  # the simulation's own ENERGY_GROWTH_LIMIT
 
 
 def rss_peak_mib() -> float:
@@ -52,6 +53,10 @@ def named_overrides(name: str, per_cell: int = 1) -> list[str]:
     return [
         f"grid.cell_size={h!r}",
         f"particles.spacing={h / per_cell!r}",
+        # the explicit SPH term limits the step by the particle spacing: 1e-3 s is stable
+        # at the paper's one particle per cell; K x K per cell at 1e-3 s blew up within
+        # 10 steps at a/h = 160 (K = 4) and is stable at 1e-3 / K (docs/performance.md)
+        f"time.dt_max={1e-3 / per_cell!r}",
         "output.interval=0",
         f"time.end={BENCH_END_TIME!r}",
     ]
@@ -103,6 +108,15 @@ class _EventClock:
         }
 
 
+def _total_energy(sim: Any, kinetic_only: bool = False) -> float:
+    """KE + PE (or KE) of the particles (J/m; collective)."""
+    from gimp_par import diagnostics as diag
+
+    p = sim.parts
+    ke, pe, _ = diag.energies(sim.comm, p.mass, p.x, p.y, p.u, p.v, sim.case.physics.gravity)
+    return float(ke) if kinetic_only else float(ke + pe)
+
+
 def _advance(sim: Any, steps: int, its: list[int]) -> int:
     """Simulation.run's per-step work without handlers; returns the steps taken. Collective."""
     lp, end = sim.loop, sim.case.time.end
@@ -142,6 +156,7 @@ def run_benchmark(
     sim = Simulation(case, comm, output=None)
     build_s = time.perf_counter() - t_build
     try:
+        energy0 = _total_energy(sim)
         warm_its: list[int] = []
         t0 = time.perf_counter()
         warm_done = _advance(sim, warmup, warm_its)
@@ -158,6 +173,7 @@ def run_benchmark(
         wall_local = time.perf_counter() - t0
         events = clock.since_reset()
         n1 = comm.allreduce(sim.parts.n, op=MPI.SUM)
+        energy1, ke1 = _total_energy(sim), _total_energy(sim, kinetic_only=True)
         local_phases = dict(sim.stepper.timers.seconds)
         extra = {k: local_phases.pop(k, 0.0) for k in ("health", "sort")}
         names = list(PHASES) + sorted(k for k in local_phases if k not in PHASES)
@@ -227,6 +243,18 @@ def run_benchmark(
                 "min": int(its_arr.min()),
                 "per_step": [int(i) for i in its],
             },
+            "energy": {
+                "start_j_per_m": energy0,
+                "end_j_per_m": energy1,
+                "growth": (energy1 - energy0) / max(abs(energy0), ke1, 1e-300),
+                "stable": bool(energy1 - energy0 <= BENCH_ENERGY_GROWTH
+                               * max(abs(energy0), ke1, 1e-300)),
+                "note": "a run whose total energy KE + PE grows by more than "
+                f"{BENCH_ENERGY_GROWTH:.0%} of the energy scale is unstable: its times "
+                "are not those of the physical flow",
+            },
+            "rebalances": sim.rebalances,
+            "split": [list(sim.grid.ownership[0]), list(sim.grid.ownership[1])],
             "warmup_s": warm_max,
             "warmup_pc_setup_s": warm_pc,
             "build_s": build_max,
@@ -280,6 +308,13 @@ def format_table(r: dict[str, Any]) -> str:
         f"{m['bytes_per_particle']:.0f} B/particle incl. baseline, "
         f"{m['bytes_per_particle_above_baseline']:.0f} above"
     )
+    e = r.get("energy")
+    if e is not None:
+        lines.append(f"energy growth {e['growth']:+.2%} of the energy scale: "
+                     + ("stable" if e["stable"] else "UNSTABLE, the times above are not "
+                        "those of the physical flow"))
+    if "split" in r:
+        lines.append(f"cell split x {r['split'][0]} y {r['split'][1]}")
     return "\n".join(lines)
 
 

@@ -241,6 +241,14 @@ class PressureSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class ParallelSpec:
+    """How the tank is split over the ranks (gimp_par/balance.py)."""
+
+    load_balance: str = "particles"
+    particle_cost: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
 class Case:
     """A validated case. `source_text` is the file's text before overrides."""
 
@@ -262,6 +270,7 @@ class Case:
     overrides: tuple[str, ...]
     preset: str = ""
     preset_values: tuple[tuple[str, Any], ...] = ()  # (dotted key, value) the preset set
+    parallel: ParallelSpec = ParallelSpec()
 
     @property
     def nx_cells(self) -> int:
@@ -651,6 +660,16 @@ SCHEMA: tuple[Table, ...] = (
           entry=Key("<name>", PAIR, REQUIRED, "Probe position `[x, y]`.", "m",
                     note="inside the tank (to 1e-12 * max(1 m, tank size))"),
           name_pattern=IDENT_PATTERN),
+    Table("parallel", "How the tank's cells are split over the MPI ranks.", (
+        Key("load_balance", STR, "particles", "\"particles\": the column and row ranges "
+            "of the split are cut so that every rank holds the same weight, a cell "
+            "weighing `1 + particle_cost x (its particles)`, recomputed every 50 steps "
+            "from the particle positions (deterministic); \"cells\": PETSc's even split "
+            "of the cells, fixed.", check=one_of("particles", "cells")),
+        Key("particle_cost", FLOAT, 1.0, "Cost of one particle's step relative to one "
+            "cell's share of the pressure solve (measured 0.4-1.3 on the dam break, "
+            "docs/performance.md).", check=interval(0.0, 1000.0)),
+    )),
     Table("pressure", "The pressure solve (KSP with options prefix `pressure_`)."),
     Table("pressure.petsc_options",
           "PETSc options for the pressure KSP, e.g. `ksp_rtol = 1e-10`: names without "
@@ -930,6 +949,8 @@ def _build(values: dict[str, Any], source: str, text: str,
         probes=tuple(probes),
         obstacles=tuple(obstacles),
         pressure=PressureSpec(options),
+        parallel=ParallelSpec(str(v["parallel.load_balance"]),
+                              float(v["parallel.particle_cost"])),
         source=source,
         source_text=text,
         overrides=overrides,

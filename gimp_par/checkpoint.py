@@ -110,7 +110,7 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
     offset, total = sum(counts[: comm.rank]), sum(counts)
     ny, nx = g.nyc, g.nxc
     pres = sim.solver.x.getArray(readonly=True)
-    (i0, i1), (j0, j1) = g.cda.getRanges()
+    (i0, i1), (j0, j1) = sim.solver.cda.getRanges()
     block = pres.reshape(j1 - j0, i1 - i0)
     attrs = comm.bcast(
         {
@@ -128,6 +128,7 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
             "provenance": provenance_json,
             "loop": _loop_to_json(lp),
             "output": json.dumps(output_state),
+            "ownership": json.dumps(g.ownership),
         }
         if comm.rank == 0
         else None,
@@ -204,6 +205,11 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
         raise CaseError("--restart", str(path), f"grid {meta['nx_cells']} x {meta['ny_cells']} "
                         f"differs from the case's {g.nxc} x {g.nyc}")
     same_ranks = int(meta["n_ranks"]) == comm.size
+    if same_ranks and "ownership" in meta:
+        # the split the run had when it wrote the checkpoint: each rank's particles,
+        # pressure and grid state are then exactly its stored ones
+        sim.relayout(tuple(json.loads(meta["ownership"])))
+        g, p = sim.grid, sim.parts
     with h5py.File(path, "r", driver="mpio", comm=comm) if h5py.get_config().mpi \
             else h5py.File(path, "r") as f:
         counts = f["rank_counts"][()]
@@ -218,7 +224,7 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
             cj = np.clip(np.floor(fields["y"] / g.h).astype(np.int64), 0, g.nyc - 1)
             mine = g.owner_of_cells(ci, cj) == comm.rank
             fields = {k: v[mine] for k, v in fields.items()}
-        (i0, i1), (j0, j1) = g.cda.getRanges()
+        (i0, i1), (j0, j1) = sim.solver.cda.getRanges()
         block = f["pressure"][j0:j1, i0:i1]
         on = g.owned_nodes
         state = f["grid_state"][on.j0:on.j1, on.i0:on.i1, :]

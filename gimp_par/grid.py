@@ -41,7 +41,8 @@ class Grid:
 
     Parameters: `nxc, nyc` cells, cell size `h` (m), `wall_flags` 1 = wall (prescribed
     zero normal velocity), 0 = open (p = 0 outside), in the order left, right, bottom,
-    top; `ghost_width` in cells (>= 2 for G2P).
+    top; `ghost_width` in cells (>= 2 for G2P). `ownership`: the cells per rank along x
+    and along y (a `len(x) x len(y)` process grid); default PETSc's even split.
     """
 
     def __init__(
@@ -52,6 +53,7 @@ class Grid:
         h: float,
         wall_flags: tuple[int, int, int, int],
         ghost_width: int,
+        ownership: tuple[list[int], list[int]] | None = None,
     ) -> None:
         if ghost_width < 2:
             raise ValueError("ghost_width must be >= 2 for the uGIMP supports")
@@ -62,6 +64,13 @@ class Grid:
         # solid obstacles: rows [i0, i1, j0, j1) of cells (set by the simulation)
         self.obstacles = np.zeros((0, 4), dtype=np.int64)
         pcomm = PETSc.Comm(comm)
+        layout: dict = {}
+        if ownership is not None:
+            ox, oy = ([int(n) for n in r] for r in ownership)
+            if len(ox) * len(oy) != comm.Get_size() or sum(ox) != nxc or sum(oy) != nyc:
+                raise ValueError(f"ownership {ox} x {oy} does not split {nxc} x {nyc} cells "
+                                 f"over {comm.Get_size()} ranks")
+            layout = {"proc_sizes": (len(ox), len(oy)), "ownership_ranges": (ox, oy)}
         self.cda = PETSc.DMDA().create(
             dim=2,
             dof=1,
@@ -69,6 +78,7 @@ class Grid:
             stencil_type=PETSc.DMDA.StencilType.STAR,
             stencil_width=1,
             comm=pcomm,
+            **layout,
         )
         px, py = self.cda.getProcSizes()
         lx, ly = (np.asarray(r, dtype=np.int64) for r in self.cda.getOwnershipRanges())
@@ -141,6 +151,17 @@ class Grid:
         ri = np.searchsorted(self.cell_ranges_x, ci, side="right") - 1
         rj = np.searchsorted(self.cell_ranges_y, cj, side="right") - 1
         return (ri + px * rj).astype(np.int32)
+
+    @property
+    def ownership(self) -> tuple[list[int], list[int]]:
+        """Cells per rank along x and along y (the DMDA ownership ranges)."""
+        return (np.diff(self.cell_ranges_x).tolist(), np.diff(self.cell_ranges_y).tolist())
+
+    def rank_node_box(self, rank: int) -> Box:
+        """The nodes owned by `rank`: its cells, plus the last node row/column at the
+        tank's right and top."""
+        b = self.rank_cell_box(rank)
+        return Box(b.i0, b.i1 + (b.i1 == self.nxc), b.j0, b.j1 + (b.j1 == self.nyc))
 
     def rank_cell_box(self, rank: int) -> Box:
         """The cells owned by `rank`."""

@@ -5,6 +5,12 @@ refreshes its values and the right-hand side from the face densities and interme
 velocities (kernels/poisson.py), solves with CG + GAMG under the options prefix
 `pressure_`, and projects the face velocities. The previous pressure is the initial
 guess. Case-file PETSc options go under the prefix; the command line wins over them.
+
+The solve has its own split of the cells, PETSc's even one, whatever split the
+particles use (gimp_par/balance.py): the phases are bulk-synchronous, so the solve must
+be balanced by cells while the particle phases are balanced by particles. When the two
+splits differ, each step moves the faces the assembly needs (one cell beyond the owned
+ones) to the solve's split and the pressures the projection needs back (balance.move_boxes).
 """
 
 from __future__ import annotations
@@ -14,10 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
+from gimp_par import balance
 from gimp_par.case import PETSC_DEFAULTS, PETSC_PREFIX
 from gimp_par.errors import SimulationError
-from gimp_par.grid import Grid
+from gimp_par.grid import Box, Grid
 from gimp_par.kernels import poisson
+
+# the face fields the assembly reads (moved to the solve's split when it differs)
+ASSEMBLY_FIELDS = (poisson.FA_RHO_U, poisson.FA_USTAR, poisson.FA_RHO_V, poisson.FA_VSTAR)
 
 # the case schema documents both (docs/case_schema.md)
 PREFIX = PETSC_PREFIX
@@ -60,10 +70,48 @@ def push_options(case_options: tuple[tuple[str, str], ...]) -> None:
 class PressureSolver:
     """Assembles and solves `sum_f k_f (p_c - p_nb) = rhs` on the owned cells of `grid`."""
 
-    def __init__(self, grid: Grid, rho0: float) -> None:
+    def __init__(self, grid: Grid, rho0: float, even_split: bool = True) -> None:
         self.grid = grid
         self.rho0 = rho0
-        cda = grid.cda
+        self._own_cda = None
+        if even_split and grid.comm.Get_size() > 1:
+            even = PETSc.DMDA().create(
+                dim=2, dof=1, sizes=(grid.nxc, grid.nyc), proc_sizes=grid.proc_sizes,
+                stencil_type=PETSc.DMDA.StencilType.STAR, stencil_width=1,
+                comm=grid.cda.getComm())
+            ranges = tuple([int(n) for n in r] for r in even.getOwnershipRanges())
+            if ranges != grid.ownership:
+                self._own_cda = even
+            else:
+                even.destroy()
+        cda = self._own_cda if self._own_cda is not None else grid.cda
+        self.cda = cda
+        (i0, i1), (j0, j1) = cda.getRanges()
+        self.owned_cells = Box(i0, i1, j0, j1)
+        (i0, i1), (j0, j1) = cda.getGhostRanges()
+        self.cell_ghost = Box(i0, i1, j0, j1)
+        self.decoupled = self._own_cda is not None
+        if self.decoupled:
+            size = grid.comm.Get_size()
+            lx, ly = (np.concatenate([[0], np.cumsum(r)]) for r in cda.getOwnershipRanges())
+            px = len(lx) - 1
+            self.rank_cells = [Box(int(lx[r % px]), int(lx[r % px + 1]), int(ly[r // px]),
+                                   int(ly[r // px + 1])) for r in range(size)]
+            # faces of the owned cells and their east/north neighbours (nodes i1, j1)
+            self._node_boxes = [grid.rank_node_box(r) for r in range(size)]
+            self._face_boxes = [Box(b.i0, b.i1 + 1, b.j0, b.j1 + 1) for b in self.rank_cells]
+            # the projection reads the pressure one cell around the grid's owned nodes
+            self._pres_boxes = [
+                Box(max(b.i0 - 1, 0), min(b.i1 + 1, grid.nxc), max(b.j0 - 1, 0),
+                    min(b.j1 + 1, grid.nyc))
+                for b in (grid.rank_cell_box(r) for r in range(size))
+            ]
+            if self._pres_boxes[grid.comm.Get_rank()] != grid.cell_ghost:
+                raise AssertionError("the grid's cell ghost box is not its cells + 1")
+            fb = self._face_boxes[grid.comm.Get_rank()]
+            self._solve_faces = np.ones((*fb.shape, poisson.N_FACE_FIELDS))
+        else:
+            self.rank_cells = [grid.rank_cell_box(r) for r in range(grid.comm.Get_size())]
         self.A = cda.createMat()
         self.b = cda.createGlobalVec()
         self.x = cda.createGlobalVec()
@@ -99,26 +147,19 @@ class PressureSolver:
         Set once with MatSetPreallocationCOO; each step only the values are refreshed.
         """
         g = self.grid
-        c = g.owned_cells
-        gc = g.cell_ghost
+        c = self.owned_cells
+        gc = self.cell_ghost
         gnx = gc.i1 - gc.i0
-        lgmap = g.cda.getLGMap()
-        rows: list[int] = []
-        cols: list[int] = []
-        for j in range(c.j0, c.j1):
-            for i in range(c.i0, c.i1):
-                row = []
-                if j > 0:
-                    row.append((i, j - 1))
-                if i > 0:
-                    row.append((i - 1, j))
-                row.append((i, j))
-                if i < g.nxc - 1:
-                    row.append((i + 1, j))
-                if j < g.nyc - 1:
-                    row.append((i, j + 1))
-                cols.extend((jj - gc.j0) * gnx + (ii - gc.i0) for ii, jj in row)
-                rows.extend([(j - gc.j0) * gnx + (i - gc.i0)] * len(row))
+        lgmap = self.cda.getLGMap()
+        jj, ii = np.meshgrid(np.arange(c.j0, c.j1), np.arange(c.i0, c.i1), indexing="ij")
+        ii, jj = ii.ravel(), jj.ravel()
+        # per owned cell (row-major), its existing neighbours in S, W, C, E, N order
+        offsets = ((0, -1), (-1, 0), (0, 0), (1, 0), (0, 1))
+        ci = np.stack([ii + di for di, _ in offsets], axis=1)
+        cj = np.stack([jj + dj for _, dj in offsets], axis=1)
+        exists = (ci >= 0) & (ci < g.nxc) & (cj >= 0) & (cj < g.nyc)
+        rows = np.broadcast_to(((jj - gc.j0) * gnx + (ii - gc.i0))[:, None], ci.shape)[exists]
+        cols = ((cj - gc.j0) * gnx + (ci - gc.i0))[exists]
         grow = lgmap.apply(np.asarray(rows, dtype=PETSc.IntType))
         gcol = lgmap.apply(np.asarray(cols, dtype=PETSc.IntType))
         return np.asarray(grow, dtype=PETSc.IntType), np.asarray(gcol, dtype=PETSc.IntType)
@@ -160,10 +201,19 @@ class PressureSolver:
         """Refresh matrix values and right-hand side from `self.faces`."""
         g = self.grid
         gi0, gj0 = g.origin
-        c = g.owned_cells
+        c = self.owned_cells
+        faces = self.faces
+        if self.decoupled:
+            # the faces the solve's rows read, from the ranks owning them in the grid
+            own = np.ascontiguousarray(self.faces[g.own_slice][..., ASSEMBLY_FIELDS])
+            moved = balance.move_boxes(g.comm, self._node_boxes, self._face_boxes, own)
+            faces = self._solve_faces
+            faces[..., ASSEMBLY_FIELDS] = moved
+            fb = self._face_boxes[g.comm.Get_rank()]
+            gi0, gj0 = fb.i0, fb.j0
         rhs = self.b.getArray()
         poisson.assemble(
-            self.faces,
+            faces,
             gi0,
             gj0,
             c.i0,
@@ -247,9 +297,13 @@ class PressureSolver:
     def project(self, acc: np.ndarray, dt: float) -> None:
         """Projected face velocities and pressures into the owned part of `grid.state_global`."""
         g = self.grid
-        g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
         pc = g.cell_ghost
-        pres = self.x_local.getArray(readonly=True).reshape(pc.shape)
+        if self.decoupled:
+            own = self.x.getArray(readonly=True).reshape(self.owned_cells.shape)
+            pres = balance.move_boxes(g.comm, self.rank_cells, self._pres_boxes, own)
+        else:
+            g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
+            pres = self.x_local.getArray(readonly=True).reshape(pc.shape)
         gi0, gj0 = g.origin
         n = g.owned_nodes
         state = g.owned_view(g.state_global, 8)
@@ -282,3 +336,5 @@ class PressureSolver:
             self._fallback_ksp.destroy()
         if self.nullspace is not None:
             self.nullspace.destroy()
+        if self._own_cda is not None:
+            self._own_cda.destroy()

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
+from gimp_par import balance
 from gimp_par import diagnostics as diag
 from gimp_par.case import Case
 from gimp_par.errors import RunStopped, SimulationError
@@ -78,24 +79,17 @@ class Simulation:
         s = case.particles.spacing
         walls = case.tank.walls
         sides = (walls.left, walls.right, walls.bottom, walls.top)
-        wall_flags = tuple(WALL_CODES[w] for w in sides)
         sph_radius = case.method.sph_radius * s
-        self.grid = Grid(
-            comm, case.nx_cells, case.ny_cells, h, wall_flags, ghost_width_for(h, sph_radius)
-        )
-        if case.obstacles:
-            self.grid.obstacles = np.array(
-                [[o.i0, o.i1, o.j0, o.j1] for o in case.obstacles], dtype=np.int64
-            )
+        self._wall_flags = tuple(WALL_CODES[w] for w in sides)
+        self._ghost_width = ghost_width_for(h, sph_radius)
+        self.grid = self._make_grid(None)
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
                       b.omega)
             for b in case.fluid.blocks
         ]
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
-        self.exchanger = Exchanger(self.grid)
         push_options(case.pressure.petsc_options)
-        self.solver = PressureSolver(self.grid, case.fluid.density)
         rho0 = case.fluid.density
         self.physics = Physics(
             rho0=rho0,
@@ -110,7 +104,7 @@ class Simulation:
             noslip=tuple(1 if w == "no-slip" else 0 for w in sides),
             sph_velocity_base=case.method.sph_velocity_base,
         )
-        self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
+        self._make_solvers()
         self.loop = LoopState()
         # set by the command line: a signal number to stop at (any rank), a function that
         # writes a checkpoint (collective, returns its path), and a fault to inject for
@@ -122,8 +116,76 @@ class Simulation:
         self.wall_checkpoint_due = False
         self._next_wall_checkpoint = math.inf
         self._last_dt = 0.0
+        self.rebalances = 0
         self.sort_particles()
         self._g_abs = math.hypot(*case.physics.gravity)
+        self.rebalance()
+
+    # -- the rank layout (gimp_par/balance.py) ------------------------------------------
+    def _make_grid(self, ownership: tuple[list[int], list[int]] | None) -> Grid:
+        case = self.case
+        grid = Grid(self.comm, case.nx_cells, case.ny_cells, case.grid.cell_size,
+                    self._wall_flags, self._ghost_width, ownership)
+        if case.obstacles:
+            grid.obstacles = np.array(
+                [[o.i0, o.i1, o.j0, o.j1] for o in case.obstacles], dtype=np.int64
+            )
+        return grid
+
+    def _make_solvers(self) -> None:
+        """The exchanger, pressure solver and stepper of `self.grid` (collective)."""
+        self.exchanger = Exchanger(self.grid)
+        self.solver = PressureSolver(self.grid, self.case.fluid.density,
+                                     even_split=self.case.parallel.load_balance == "particles")
+        self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
+
+    def rebalance(self) -> bool:
+        """Re-split the tank if `parallel.load_balance = "particles"` and a split of less
+        predicted cost exists (gimp_par/balance.py); True if it moved (collective)."""
+        if self.comm.Get_size() == 1 or self.case.parallel.load_balance != "particles":
+            return False
+        g, p = self.grid, self.parts
+        split, _, _ = balance.choose_ownership(
+            self.comm, p.x, p.y, g.h, g.nxc, g.nyc, g.proc_sizes, g.ghost_width,
+            self.case.parallel.particle_cost, g.ownership)
+        return self.relayout(split)
+
+    def relayout(self, ownership: tuple[list[int], list[int]]) -> bool:
+        """Move the run onto a grid with the given ownership ranges: the particles, the
+        projected grid state and the pressure (the next solve's initial guess) go to
+        their new owners; the pressure solver and its preconditioner are rebuilt.
+        Returns False (and does nothing) if the split is the present one. Collective."""
+        old = self.grid
+        ownership = ([int(n) for n in ownership[0]], [int(n) for n in ownership[1]])
+        if ownership == old.ownership:
+            return False
+        comm, size = self.comm, self.comm.Get_size()
+        old_cells = list(self.solver.rank_cells)  # the solve's own split
+        old_nodes = [old.rank_node_box(r) for r in range(size)]
+        pres = self.solver.x.getArray(readonly=True).reshape(self.solver.owned_cells.shape)
+        pres = pres.copy()
+        state = old.owned_view(old.state_global, N_STATE_FIELDS).copy()
+        floats, ints = self.parts.pack(np.arange(self.parts.n))
+        timers, fallbacks = self.stepper.timers, self.solver.fallbacks
+        self.solver.destroy()
+        old.destroy()
+        self.grid = g = self._make_grid(ownership)
+        new_nodes = [g.rank_node_box(r) for r in range(size)]
+        state = balance.move_boxes(comm, old_nodes, new_nodes, state)
+        ci = np.clip(np.floor(floats[:, 0] / g.h).astype(np.int64), 0, g.nxc - 1)
+        cj = np.clip(np.floor(floats[:, 1] / g.h).astype(np.int64), 0, g.nyc - 1)
+        floats, ints = balance.move_rows(comm, g.owner_of_cells(ci, cj), floats, ints)
+        self.parts.n = 0
+        self.parts.append(floats, ints)
+        self._make_solvers()
+        pres = balance.move_boxes(comm, old_cells, self.solver.rank_cells, pres)
+        self.stepper.timers = timers
+        self.solver.fallbacks = fallbacks
+        self.solver.x.setArray(pres.ravel())
+        g.state_global.setArray(state.ravel())
+        g.fill_state_ghosts()
+        self.sort_particles()
+        return True
 
     # -- set-up facts -----------------------------------------------------------------
     def modelled_terms(self) -> tuple[list[str], list[str]]:
@@ -414,6 +476,11 @@ class Simulation:
         if self.inject_fault is not None and self.inject_fault == (self.comm.rank, lp.step):
             raise RuntimeError(f"injected fault (GIMP_PAR_INJECT_FAULT) on rank "
                                f"{self.comm.rank} before step {lp.step + 1}")
+        if lp.step % ALIGN_STEPS == 0:
+            t0 = time.perf_counter()
+            if self.rebalance():
+                self.rebalances += 1
+            self.stepper.timers.add("balance", t0)
         dt = self.choose_dt()
         if lp.step % ALIGN_STEPS == 0:
             self.solver.fresh_setup_next = True

@@ -98,9 +98,10 @@ class Stepper:
         self.obstacle_rects = grid.obstacles.astype(np.float64) * grid.h
         self._work: dict[str, np.ndarray] = {}
         g = grid
-        # SPH cell list covering the ghosted region plus the radius
+        # SPH cell list covering the ghosted region plus the radius, bins of side r (at
+        # K x K particles per cell r < h: bins of h would scan 2-4x the candidates)
         r = physics.sph_radius
-        self.bin = max(r, g.h)
+        self.bin = r  # the search covers the 3 x 3 bins around a particle: side >= r
         gx0, gx1 = g.ghost_nodes.i0 * g.h - r, g.ghost_nodes.i1 * g.h + r
         gy0, gy1 = g.ghost_nodes.j0 * g.h - r, g.ghost_nodes.j1 * g.h + r
         self.bin_origin = (gx0, gy0)

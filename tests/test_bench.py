@@ -79,8 +79,9 @@ def test_main_writes_complete_json(shared_tmp: Path, comm: MPI.Comm) -> None:
     assert mem["peak_rss_mib_max"] > 0 and mem["bytes_per_particle"] > 0
     for path, value in _numbers(r):
         assert math.isfinite(value), path
-        if not path.startswith(".argv"):
+        if not path.startswith((".argv", ".energy")):  # energies and their change: signed
             assert value >= 0.0, path
+    assert r["energy"]["stable"] and r["energy"]["growth"] <= 0.05
     # the command-line PETSc option was used, and removed again afterwards
     assert r["petsc_options"]["pressure_ksp_rtol"] == "1e-7"
     assert not PETSc.Options().hasName("pressure_ksp_rtol")

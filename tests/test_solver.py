@@ -211,3 +211,27 @@ def test_closed_full_tank_gauge(comm: MPI.Comm) -> None:
     sim.run(progress=False)
     assert max(r["max_speed"] for r in out.rows) <= 1e-4
     sim.destroy()
+
+
+def test_fast_dam_break_follows_martin_and_moyce(comm: MPI.Comm) -> None:
+    """cases/dam_break_fast.toml (the paper's 3200 particles, 4 x 4 per cell, CFL 1) to
+    t = 0.3 s: the shifted front is within 5% of Martin & Moyce on average over the points
+    in range and within 10% at each (measured over the whole comparison of the 2 s run:
+    2.0% mean, docs/performance.md)."""
+    sim, rows = run_case(comm, "cases/dam_break_fast.toml",
+                         ["time.end=0.3", "output.timeseries_interval=0.0025"])
+    a, g = 0.146, 9.8
+    t = np.array([r["time"] for r in rows])
+    z = np.array([r["front"] for r in rows]) / a
+    T = t * math.sqrt(2 * g / a)
+    # Martin & Moyce Table 2 (gimp_par/refdata), T <= 3
+    errors = []
+    for t_ref, z_ref in ((0.84, 1.22), (1.19, 1.44), (1.43, 1.67), (1.63, 1.89),
+                         (1.98, 2.33), (2.51, 3.00), (2.98, 3.67)):
+        z_sim = np.interp(t_ref - 0.175, T, z)
+        errors.append(abs(z_sim - z_ref) / z_ref)
+        assert errors[-1] <= 0.10, (t_ref, z_sim, z_ref)
+    print(f"fast dam break: front errors {np.round(errors, 4).tolist()}")
+    assert np.mean(errors) <= 0.05, errors
+    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-13)
+    sim.destroy()
