@@ -2,21 +2,20 @@
 
 The DMDA splits a tank into a `px x py` tensor product of column and row ranges. By
 default PETSc makes the ranges equal, which leaves the ranks without water idle in the
-particle phases (the dam break's water starts in a quarter of the tank). Here each
-cell costs `1 + particle_cost * (particles in it)` (in units of one cell's share of a
-step: the pressure solve, assembly and projection), the columns and rows are weighted
-by the sum over the cells they hold, and the ranges are cut where the cumulative weight
-crosses equal shares. The phases of a step are bulk-synchronous (the solve waits for
-the rank with most cells, SPH for the one with most particles), so one split cannot
-balance both when the water fills part of the tank: `choose_ownership` tries a range
-of particle weights and keeps the split of least predicted `max(cells) + particle_cost
-* max(particles)`. The choice depends only on the particle positions and the present
-split, so a run (and its restart) is deterministic.
+particle phases (the dam break's water starts in a quarter of the tank). The phases of a step
+are bulk-synchronous (the node-field phases wait for the rank with most cells, SPH for
+the one with most particles), so `choose_ownership` cuts the column and row ranges at
+equal shares of the weights `1 + lam * particles` for a range of `lam` and keeps the
+split of least predicted `max(cells) + particle_cost * max(particles)`. The pressure
+solve keeps the even split of its own DMDA (pressure.py). The choice depends only on
+the particle positions and the present split, so a run (and its restart) is
+deterministic.
 
-This module owns the communication of re-partitioning (rare: at start and every
-ALIGN_STEPS steps when the split changes): all-reduces of the column/row weights and
-all-to-all moves of the box-shaped grid arrays and of the particles. The cutting itself
-(`balanced_ranges`) is a plain function on arrays.
+This module owns the communication of re-partitioning (at start and every ALIGN_STEPS
+steps: two small all-reduces; all-to-all moves of the grid arrays and the particles
+when the split changes) and the per-step moves between the grid's and the solve's
+splits (`BoxMove`). The cutting itself (`balanced_ranges`) is a plain function on
+arrays.
 """
 
 from __future__ import annotations
@@ -126,51 +125,76 @@ def _intersect(a: Box, b: Box) -> Box | None:
     return Box(i0, i1, j0, j1)
 
 
+class BoxMove:
+    """A planned re-distribution of a global array split into boxes: each rank holds its
+    part on `old_boxes[rank]` and receives its part on `new_boxes[rank]` (the old boxes
+    tile the global index range; the new ones may overlap, e.g. owned cells plus a ring).
+    Arrays have the shape `(rows, cols, *tail)` of their box.
+
+    The intersections, counts and message buffers are computed once; `run` only copies
+    and communicates (one Alltoallv), so a move repeated every step allocates nothing.
+    """
+
+    def __init__(self, comm: MPI.Comm, old_boxes: list[Box], new_boxes: list[Box],
+                 tail: tuple[int, ...] = ()) -> None:
+        self.comm = comm
+        me = comm.Get_rank()
+        self.shape = (*new_boxes[me].shape, *tail)
+        self._tail = tail
+        # (offset into the buffer, slices into the local array, block shape) per peer
+        self._send, self._scount, self._sdispl = self._plan(old_boxes[me], new_boxes, True)
+        self._recv, self._rcount, self._rdispl = self._plan(new_boxes[me], old_boxes, False)
+        self._sbuf = np.empty(int(self._scount.sum()))
+        self._rbuf = np.empty(int(self._rcount.sum()))
+
+    def _plan(self, mine: Box, peers: list[Box], sending: bool):
+        per = int(np.prod(self._tail)) if self._tail else 1
+        counts = np.zeros(len(peers), np.int64)
+        overlaps: list[tuple[int, Box]] = []
+        for r, peer in enumerate(peers):
+            ov = _intersect(mine, peer) if sending else _intersect(peer, mine)
+            if ov is not None:
+                overlaps.append((r, ov))
+                counts[r] = ov.shape[0] * ov.shape[1] * per
+        displ = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        blocks = [(int(displ[r]), (slice(ov.j0 - mine.j0, ov.j1 - mine.j0),
+                                   slice(ov.i0 - mine.i0, ov.i1 - mine.i0)),
+                   (*ov.shape, *self._tail))
+                  for r, ov in overlaps]
+        return blocks, counts, displ
+
+    def run(self, data: np.ndarray, out: np.ndarray | None = None,
+            fields: tuple[int, ...] | None = None) -> np.ndarray:
+        """Move `data` (this rank's old box) into `out` (its new box; allocated if None).
+        With `fields`, the arrays have more fields than `tail` and only these are read
+        from `data` and written to `out` (tail = (len(fields),)). Collective."""
+        if out is None:
+            out = np.empty(self.shape)
+        for off, (js, is_), shp in self._send:
+            view = self._sbuf[off : off + int(np.prod(shp))].reshape(shp)
+            if fields is None:
+                view[...] = data[js, is_]
+            else:
+                for c, f in enumerate(fields):
+                    view[..., c] = data[js, is_, f]
+        self.comm.Alltoallv([self._sbuf, self._scount, self._sdispl, MPI.DOUBLE],
+                            [self._rbuf, self._rcount, self._rdispl, MPI.DOUBLE])
+        for off, (js, is_), shp in self._recv:
+            view = self._rbuf[off : off + int(np.prod(shp))].reshape(shp)
+            if fields is None:
+                out[js, is_] = view
+            else:
+                for c, f in enumerate(fields):
+                    out[js, is_, f] = view[..., c]
+        return out
+
+
 def move_boxes(
     comm: MPI.Comm, old_boxes: list[Box], new_boxes: list[Box], data: np.ndarray
 ) -> np.ndarray:
-    """Re-distribute a global array split into boxes: this rank holds `data` (shape
-    `(rows, cols, ...)`) on `old_boxes[rank]` and gets back its part on `new_boxes[rank]`.
-
-    The boxes of either list must tile the same global index range. Collective
-    (one Alltoallv of the array's bytes).
-    """
-    me = comm.Get_rank()
-    size = comm.Get_size()
-    mine_old, mine_new = old_boxes[me], new_boxes[me]
-    tail = data.shape[2:]
-    per = int(np.prod(tail)) if tail else 1
-    send_parts, send_counts = [], np.zeros(size, np.int64)
-    for r in range(size):
-        ov = _intersect(mine_old, new_boxes[r])
-        if ov is None:
-            continue
-        blk = data[ov.j0 - mine_old.j0 : ov.j1 - mine_old.j0,
-                   ov.i0 - mine_old.i0 : ov.i1 - mine_old.i0]
-        send_parts.append(np.ascontiguousarray(blk, dtype=np.float64).ravel())
-        send_counts[r] = blk.size
-    recv_counts = np.zeros(size, np.int64)
-    recv_boxes: list[Box | None] = []
-    for r in range(size):
-        ov = _intersect(old_boxes[r], mine_new)
-        recv_boxes.append(ov)
-        if ov is not None:
-            recv_counts[r] = (ov.j1 - ov.j0) * (ov.i1 - ov.i0) * per
-    send = np.concatenate(send_parts) if send_parts else np.zeros(0)
-    recv = np.empty(int(recv_counts.sum()))
-    sdispl = np.concatenate([[0], np.cumsum(send_counts)[:-1]])
-    rdispl = np.concatenate([[0], np.cumsum(recv_counts)[:-1]])
-    comm.Alltoallv([send, send_counts, sdispl, MPI.DOUBLE],
-                   [recv, recv_counts, rdispl, MPI.DOUBLE])
-    out = np.empty((*mine_new.shape, *tail))
-    for r, ov in enumerate(recv_boxes):
-        if ov is None:
-            continue
-        blk = recv[rdispl[r] : rdispl[r] + recv_counts[r]].reshape(
-            ov.j1 - ov.j0, ov.i1 - ov.i0, *tail)
-        out[ov.j0 - mine_new.j0 : ov.j1 - mine_new.j0,
-            ov.i0 - mine_new.i0 : ov.i1 - mine_new.i0] = blk
-    return out
+    """A one-off BoxMove of `data` (shape `(rows, cols, ...)` of this rank's old box);
+    returns this rank's new box. Collective."""
+    return BoxMove(comm, old_boxes, new_boxes, data.shape[2:]).run(data)
 
 
 def move_rows(

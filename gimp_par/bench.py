@@ -108,13 +108,13 @@ class _EventClock:
         }
 
 
-def _total_energy(sim: Any, kinetic_only: bool = False) -> float:
-    """KE + PE (or KE) of the particles (J/m; collective)."""
+def _energies(sim: Any) -> tuple[float, float]:
+    """(KE + PE, KE) of the particles (J/m; collective)."""
     from gimp_par import diagnostics as diag
 
     p = sim.parts
     ke, pe, _ = diag.energies(sim.comm, p.mass, p.x, p.y, p.u, p.v, sim.case.physics.gravity)
-    return float(ke) if kinetic_only else float(ke + pe)
+    return float(ke + pe), float(ke)
 
 
 def _advance(sim: Any, steps: int, its: list[int]) -> int:
@@ -156,7 +156,7 @@ def run_benchmark(
     sim = Simulation(case, comm, output=None)
     build_s = time.perf_counter() - t_build
     try:
-        energy0 = _total_energy(sim)
+        energy0, _ = _energies(sim)
         warm_its: list[int] = []
         t0 = time.perf_counter()
         warm_done = _advance(sim, warmup, warm_its)
@@ -173,7 +173,7 @@ def run_benchmark(
         wall_local = time.perf_counter() - t0
         events = clock.since_reset()
         n1 = comm.allreduce(sim.parts.n, op=MPI.SUM)
-        energy1, ke1 = _total_energy(sim), _total_energy(sim, kinetic_only=True)
+        energy1, ke1 = _energies(sim)
         local_phases = dict(sim.stepper.timers.seconds)
         extra = {k: local_phases.pop(k, 0.0) for k in ("health", "sort")}
         names = list(PHASES) + sorted(k for k in local_phases if k not in PHASES)

@@ -661,14 +661,15 @@ SCHEMA: tuple[Table, ...] = (
                     note="inside the tank (to 1e-12 * max(1 m, tank size))"),
           name_pattern=IDENT_PATTERN),
     Table("parallel", "How the tank's cells are split over the MPI ranks.", (
-        Key("load_balance", STR, "particles", "\"particles\": the column and row ranges "
-            "of the split are cut so that every rank holds the same weight, a cell "
-            "weighing `1 + particle_cost x (its particles)`, recomputed every 50 steps "
-            "from the particle positions (deterministic); \"cells\": PETSc's even split "
-            "of the cells, fixed.", check=one_of("particles", "cells")),
+        Key("load_balance", STR, "particles", "\"particles\": the particles and node "
+            "fields use column and row ranges chosen by a cost model, `max(cells) + "
+            "particle_cost x max(particles)` over the ranks, recomputed every 50 steps "
+            "from the particle positions (deterministic), while the pressure solve keeps "
+            "PETSc's even split (docs/design.md, Load balance); \"cells\": PETSc's even "
+            "split for everything, fixed.", check=one_of("particles", "cells")),
         Key("particle_cost", FLOAT, 1.0, "Cost of one particle's step relative to one "
-            "cell's share of the pressure solve (measured 0.4-1.3 on the dam break, "
-            "docs/performance.md).", check=interval(0.0, 1000.0)),
+            "cell of the particles' split, in the cost model of `load_balance`.",
+            check=interval(0.0, 1000.0)),
     )),
     Table("pressure", "The pressure solve (KSP with options prefix `pressure_`)."),
     Table("pressure.petsc_options",

@@ -10,7 +10,8 @@ The solve has its own split of the cells, PETSc's even one, whatever split the
 particles use (gimp_par/balance.py): the phases are bulk-synchronous, so the solve must
 be balanced by cells while the particle phases are balanced by particles. When the two
 splits differ, each step moves the faces the assembly needs (one cell beyond the owned
-ones) to the solve's split and the pressures the projection needs back (balance.move_boxes).
+ones) to the solve's split and the pressures the projection needs back (balance.BoxMove,
+planned once).
 """
 
 from __future__ import annotations
@@ -98,18 +99,23 @@ class PressureSolver:
             self.rank_cells = [Box(int(lx[r % px]), int(lx[r % px + 1]), int(ly[r // px]),
                                    int(ly[r // px + 1])) for r in range(size)]
             # faces of the owned cells and their east/north neighbours (nodes i1, j1)
-            self._node_boxes = [grid.rank_node_box(r) for r in range(size)]
-            self._face_boxes = [Box(b.i0, b.i1 + 1, b.j0, b.j1 + 1) for b in self.rank_cells]
+            node_boxes = [grid.rank_node_box(r) for r in range(size)]
+            face_boxes = [Box(b.i0, b.i1 + 1, b.j0, b.j1 + 1) for b in self.rank_cells]
             # the projection reads the pressure one cell around the grid's owned nodes
-            self._pres_boxes = [
+            pres_boxes = [
                 Box(max(b.i0 - 1, 0), min(b.i1 + 1, grid.nxc), max(b.j0 - 1, 0),
                     min(b.j1 + 1, grid.nyc))
                 for b in (grid.rank_cell_box(r) for r in range(size))
             ]
-            if self._pres_boxes[grid.comm.Get_rank()] != grid.cell_ghost:
+            if pres_boxes[grid.comm.Get_rank()] != grid.cell_ghost:
                 raise AssertionError("the grid's cell ghost box is not its cells + 1")
-            fb = self._face_boxes[grid.comm.Get_rank()]
+            fb = face_boxes[grid.comm.Get_rank()]
+            self._face_origin = (fb.i0, fb.j0)
             self._solve_faces = np.ones((*fb.shape, poisson.N_FACE_FIELDS))
+            self._face_move = balance.BoxMove(grid.comm, node_boxes, face_boxes,
+                                              (len(ASSEMBLY_FIELDS),))
+            self._pres_move = balance.BoxMove(grid.comm, self.rank_cells, pres_boxes)
+            self._pres = np.empty(self._pres_move.shape)
         else:
             self.rank_cells = [grid.rank_cell_box(r) for r in range(grid.comm.Get_size())]
         self.A = cda.createMat()
@@ -205,12 +211,9 @@ class PressureSolver:
         faces = self.faces
         if self.decoupled:
             # the faces the solve's rows read, from the ranks owning them in the grid
-            own = np.ascontiguousarray(self.faces[g.own_slice][..., ASSEMBLY_FIELDS])
-            moved = balance.move_boxes(g.comm, self._node_boxes, self._face_boxes, own)
-            faces = self._solve_faces
-            faces[..., ASSEMBLY_FIELDS] = moved
-            fb = self._face_boxes[g.comm.Get_rank()]
-            gi0, gj0 = fb.i0, fb.j0
+            faces = self._face_move.run(self.faces[g.own_slice], self._solve_faces,
+                                        ASSEMBLY_FIELDS)
+            gi0, gj0 = self._face_origin
         rhs = self.b.getArray()
         poisson.assemble(
             faces,
@@ -300,7 +303,7 @@ class PressureSolver:
         pc = g.cell_ghost
         if self.decoupled:
             own = self.x.getArray(readonly=True).reshape(self.owned_cells.shape)
-            pres = balance.move_boxes(g.comm, self.rank_cells, self._pres_boxes, own)
+            pres = self._pres_move.run(own, self._pres)
         else:
             g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
             pres = self.x_local.getArray(readonly=True).reshape(pc.shape)
