@@ -110,6 +110,8 @@ class Block:
     wavelength: float = 0.0  # m (used when amplitude > 0)
     phase: float = 0.0  # rad
     omega: float = 0.0  # rad/s: rigid rotation about the block's centre, added to (u, v)
+    # 1/s: (du/dx, du/dy, dv/dx, dv/dy) of a linear field about the centre, added to (u, v)
+    gradient: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     @property
     def y_max(self) -> float:
@@ -150,6 +152,25 @@ class Block:
         xs = (np.arange(k0, k1) + 0.5) * spacing
         ys = (np.arange(m0, m1) + 0.5) * spacing
         return int(self.inside(xs[None, :], ys[:, None], spacing).sum())
+
+
+@dataclass(frozen=True, slots=True)
+class Port:
+    """An inflow or outflow segment of a tank side: faces [k0, k1) along the side.
+
+    `lo, hi` (m) run along the side (y on left/right, x on bottom/top); an inflow
+    prescribes the inward normal speed `speed` (m/s) between `start` and `stop` (s).
+    """
+
+    kind: str  # "inflow" or "outflow"
+    side: str
+    lo: float
+    hi: float
+    k0: int
+    k1: int
+    speed: float = 0.0
+    start: float = 0.0
+    stop: float = math.inf
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,6 +292,7 @@ class Case:
     preset: str = ""
     preset_values: tuple[tuple[str, Any], ...] = ()  # (dotted key, value) the preset set
     parallel: ParallelSpec = ParallelSpec()
+    ports: tuple[Port, ...] = ()  # inflow and outflow segments, inflows first
 
     @property
     def nx_cells(self) -> int:
@@ -365,6 +387,12 @@ def _to_pair(v: object) -> tuple[float, float]:
     return _to_float(v[0]), _to_float(v[1])
 
 
+def _to_quad(v: object) -> tuple[float, float, float, float]:
+    if not isinstance(v, list) or len(v) != 4:
+        raise _BadType
+    return _to_float(v[0]), _to_float(v[1]), _to_float(v[2]), _to_float(v[3])
+
+
 def _to_str(v: object) -> str:
     if not isinstance(v, str):
         raise _BadType
@@ -392,6 +420,7 @@ def _to_option(v: object) -> str:
 FLOAT = Kind("float", _to_float)
 INT = Kind("int", _to_int)
 PAIR = Kind("[float, float]", _to_pair)
+QUAD = Kind("[float, float, float, float]", _to_quad)
 STR = Kind("string", _to_str)
 BOOL = Kind("bool", _to_bool)
 OPTION = Kind("string, int, float or bool", _to_option)
@@ -431,7 +460,7 @@ POSITIVE = interval(0.0, lo_open=True)
 
 
 def each_abs_le(bound: float) -> Check:
-    """Both components of a pair with |c| <= bound."""
+    """Every component of a pair (or quadruple) with |c| <= bound."""
     return Check(f"each |component| <= {_num(bound)}",
                  lambda v: all(abs(c) <= bound for c in v))
 
@@ -506,6 +535,7 @@ class Table:
 
 
 WALL_TYPES = ("free-slip", "no-slip", "open")
+WALL_SIDES_ = ("left", "right", "bottom", "top")
 NAME_PATTERN = r"[A-Za-z0-9_.-]+"
 IDENT_PATTERN = r"[A-Za-z0-9_]+"
 PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"))
@@ -589,6 +619,12 @@ SCHEMA: tuple[Table, ...] = (
         Key("angular_velocity", FLOAT, 0.0, "An initial rigid rotation about the block's "
             "centre `((x0 + x1)/2, (y0 + y1)/2)`, counter-clockwise, added to `velocity`: "
             "`u -= omega (y - yc)`, `v += omega (x - xc)`.", "rad/s", interval(-1000.0, 1000.0)),
+        Key("velocity_gradient", QUAD, (0.0, 0.0, 0.0, 0.0), "An initial linear velocity "
+            "field about the block's centre, `[du/dx, du/dy, dv/dx, dv/dy]`, added to "
+            "`velocity` and the rotation: `u += du/dx (x - xc) + du/dy (y - yc)`, `v += "
+            "dv/dx (x - xc) + dv/dy (y - yc)`: a shear (`[0, g, 0, 0]`), a strain (`[a, 0, "
+            "0, -a]`), a rotation (`[0, -w, w, 0]`) or any mix.", "1/s", each_abs_le(1000.0),
+            note="divergence-free: |du/dx + dv/dy| <= 1e-9 max |entry|"),
     ), required=True, array=True),
     Table("obstacles", "Solid rectangles inside the tank (walls for the grid and the "
           "particles: zero normal velocity, free slip); default none. Their sides must lie "
@@ -597,6 +633,33 @@ SCHEMA: tuple[Table, ...] = (
             note="inside [0, tank.width], multiples of grid.cell_size"),
         Key("y", PAIR, REQUIRED, "`[y0, y1]`: the obstacle's y range.", "m", INCREASING,
             note="inside [0, tank.height], multiples of grid.cell_size"),
+    ), array=True),
+    Table("inflows", "Inflow segments of the tank's sides; default none. Fluid enters "
+          "through the segment at the given speed, normal to the side: the segment's faces "
+          "prescribe that velocity (walls for the pressure solve) and particles enter in "
+          "layers one spacing apart, with the inflow speed and the fluid's density. The "
+          "segment must lie on cell faces; segments on one side must not overlap; the tank "
+          "needs an open side or an outflow for the fluid to leave or rise into.", (
+        Key("side", STR, REQUIRED, "The side the fluid enters through.",
+            check=one_of(*WALL_SIDES_)),
+        Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on the left and right "
+            "sides, x on the bottom and top.", "m", INCREASING,
+            note="inside the side, multiples of grid.cell_size"),
+        Key("speed", FLOAT, REQUIRED, "Inflow speed into the tank, normal to the side.",
+            "m/s", interval(0.0, 1000.0, lo_open=True)),
+        Key("start", FLOAT, 0.0, "Time the inflow starts.", "s", interval(0.0)),
+        Key("stop", FLOAT, math.inf, "Time the inflow stops (inf = never); the segment is "
+            "a wall outside [start, stop).", "s", interval(0.0)),
+    ), array=True),
+    Table("outflows", "Outflow segments of wall sides; default none. The segment is open "
+          "(pressure 0 at the boundary, as an open side) and particles whose centre "
+          "crosses it leave the run. It must lie on cell faces of a wall side and must not "
+          "overlap another segment.", (
+        Key("side", STR, REQUIRED, "The side the fluid leaves through.",
+            check=one_of(*WALL_SIDES_)),
+        Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on the left and right "
+            "sides, x on the bottom and top.", "m", INCREASING,
+            note="inside the side, multiples of grid.cell_size"),
     ), array=True),
     Table("physics", "Body force.", (
         Key("gravity", PAIR, (0.0, -9.8), "Gravity `[gx, gy]`.", "m/s^2",
@@ -857,8 +920,14 @@ def _build(values: dict[str, Any], source: str, text: str,
             if y1 + amp > height + tol:
                 raise CaseError(f"fluid.blocks[{i}].surface_amplitude", amp,
                                 f"the crest y1 + A = {y1 + amp!r} must be <= tank.height")
+        grad = tuple(float(c) for c in b["velocity_gradient"])
+        if abs(grad[0] + grad[3]) > 1e-9 * max(abs(c) for c in grad):
+            raise CaseError(f"fluid.blocks[{i}].velocity_gradient", list(grad),
+                            f"must be divergence-free (incompressible): du/dx + dv/dy = "
+                            f"{grad[0] + grad[3]!r} 1/s, allowed |du/dx + dv/dy| <= 1e-9 "
+                            "max |entry|")
         block = Block(x0, x1, y0, y1, u, w, amp, lam, float(b["surface_phase"]),
-                      float(b["angular_velocity"]))
+                      float(b["angular_velocity"]), grad)
         if block.n_particles(s) == 0:
             raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
                             "contains no particle lattice point; particle centres are at "
@@ -913,6 +982,49 @@ def _build(values: dict[str, Any], source: str, text: str,
                                 f"overlaps fluid.blocks[{j}]")
         obstacles.append(ob)
 
+
+    walls_by_side = {side: str(v[f"tank.walls.{side}"]) for side in WALL_SIDES_}
+    side_length = {"left": height, "right": height, "bottom": width, "top": width}
+    ports: list[Port] = []
+    for table in ("inflows", "outflows"):
+        for i, e in enumerate(v.get(table, [])):
+            side, (lo, hi) = str(e["side"]), e["range"]
+            where = f"{table}[{i}]"
+            size = side_length[side]
+            if lo < -tol or hi > size + tol:
+                raise CaseError(f"{where}.range", [lo, hi], f"must lie on the {side} side, "
+                                f"0 <= lo < hi <= {size!r} m")
+            ks = []
+            for edge in (lo, hi):
+                c = round(edge / h)
+                if abs(edge / h - c) > 1e-9 * max(1.0, abs(edge / h)):
+                    raise CaseError(f"{where}.range", [lo, hi], "must lie on cell faces: "
+                                    f"multiples of grid.cell_size = {h!r}")
+                ks.append(c)
+            if table == "outflows":
+                if walls_by_side[side] == "open":
+                    raise CaseError(f"{where}.side", side, "is already open "
+                                    "(tank.walls); an outflow must be on a wall side")
+                port = Port("outflow", side, lo, hi, ks[0], ks[1])
+            else:
+                start, stop = float(e["start"]), float(e["stop"])
+                if not stop > start:
+                    raise CaseError(f"{where}.stop", stop, f"must be > start = {start!r}")
+                port = Port("inflow", side, lo, hi, ks[0], ks[1], float(e["speed"]),
+                            start, stop)
+            for j, other in enumerate(ports):
+                if other.side == side and min(other.k1, port.k1) > max(other.k0, port.k0):
+                    name = f"{other.kind}s[{sum(q.kind == other.kind for q in ports[:j])}]"
+                    raise CaseError(f"{where}.range", [lo, hi], f"overlaps {name} "
+                                    f"(range [{other.lo!r}, {other.hi!r}]) on the {side} side")
+            ports.append(port)
+    if any(q.kind == "inflow" for q in ports) and not (
+        any(w == "open" for w in walls_by_side.values())
+        or any(q.kind == "outflow" for q in ports)
+    ):
+        raise CaseError("inflows[0]", "(closed tank)", "an incompressible fluid needs a way "
+                        "out: open a side (tank.walls) or add an outflow")
+
     probes: list[Probe] = []
     for name, (px, py) in v["probes"]:
         if not (-tol <= px <= width + tol and -tol <= py <= height + tol):
@@ -950,6 +1062,7 @@ def _build(values: dict[str, Any], source: str, text: str,
         probes=tuple(probes),
         obstacles=tuple(obstacles),
         pressure=PressureSpec(options),
+        ports=tuple(ports),
         parallel=ParallelSpec(str(v["parallel.load_balance"]),
                               float(v["parallel.particle_cost"])),
         source=source,

@@ -1,6 +1,7 @@
 """Checks of the scene library against analytic values (the dam break has gimp_par.validate).
 
-    python -m gimp_par.checks KIND RUN_DIR      # KIND: standing_wave, free_fall, hydrostatic
+    python -m gimp_par.checks KIND RUN_DIR
+    # KIND: standing_wave, free_fall, hydrostatic, filling_tank, ritter_outflow
 
 Each check reads a finished run (case.toml with the run's overrides from run.json, and
 timeseries.csv), prints its figures with the tolerance, writes RUN_DIR/checks.json and
@@ -18,6 +19,17 @@ exits 0 when every figure is within its tolerance, 1 when one is not, 2 on bad i
   (measured over the window: spread up to 0.17, distance down to 0.80; docs/validation.md).
 - hydrostatic: the probe nearest the floor against `rho g (H - y) + eps rho g (H_tank - H)`
   (1%) and the largest speed after t = 0.5 s against `sqrt(g H)` (1%).
+- filling_tank (one inflow, no outflow): the level H(t) = H0 + U L (clip(t) - start) / W
+  of the first block's depth H0 and the inflowed volume. The fluid volume in the tank at
+  the end against H W (within one particle layer of the inflow: s / (U (stop - start)));
+  the probe nearest the floor against hydrostatics of H(t), `rho g (H - y) + eps rho g
+  (H_tank - H)`: while filling (0.1 s after the start to the stop), the mean deviation
+  relative to the whole rise `rho g (H_end - H0)`, at most 10% (sloshing and the inflow's
+  momentum); once settled (0.2 s after the stop), the largest deviation relative to the
+  pressure, at most 2%.
+- ritter_outflow: the outflow rate, the least-squares slope of the fluid volume in the
+  tank over 0.3 s to min(end, length / sqrt(g H0)), against Ritter's dam-break discharge
+  `(8/27) sqrt(g) H0^(3/2)` (the depth H0 of the first block), at most 3%.
 """
 
 from __future__ import annotations
@@ -36,6 +48,9 @@ from gimp_par.case import Case, CaseError, parse_case
 STANDING_WAVE_TOLERANCE = 0.03  # at 40 cells of depth (first order in h: 3.5% at 20, 2.0% at 40)
 FREE_FALL_TOLERANCE = 0.01
 HYDROSTATIC_TOLERANCE = 0.01
+FILLING_RISE_TOLERANCE = 0.10  # measured 4.7% at 2 x 2 per cell, h = 5 mm
+FILLING_SETTLED_TOLERANCE = 0.02  # measured 1.1%
+RITTER_TOLERANCE = 0.03  # measured +1.6% at 10 cells of depth, +1.1% at 20
 
 
 def load_run(run_dir: Path) -> tuple[Case, dict[str, np.ndarray]]:
@@ -122,7 +137,76 @@ def hydrostatic(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
                                                    HYDROSTATIC_TOLERANCE)}}
 
 
-CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic}
+def _inflow_level(case: Case, t: np.ndarray
+                  ) -> tuple[np.ndarray, float, float, float, float]:
+    """Level H(t) (m) of a tank filled by its one inflow, the start and stop times (s),
+    the inflowed volume (m^2 per unit depth) and the inflow's length (m)."""
+    inflows = [p for p in case.ports if p.kind == "inflow"]
+    if len(inflows) != 1 or any(p.kind == "outflow" for p in case.ports):
+        raise CaseError("inflows", len(inflows), "a filling-tank check needs one inflow and "
+                        "no outflow")
+    f = inflows[0]
+    stop = min(f.stop, case.time.end)
+    if not stop > f.start + 0.1:
+        raise CaseError("inflows[0].stop", f.stop, "the inflow must last more than 0.1 s")
+    added = f.speed * (f.hi - f.lo) * (stop - f.start)
+    h0 = case.fluid.blocks[0].y1
+    level = h0 + f.speed * (f.hi - f.lo) * (np.clip(t, f.start, stop) - f.start) / case.tank.width
+    return level, f.start, stop, added, f.hi - f.lo
+
+
+def filling_tank(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    g = math.hypot(*case.physics.gravity)
+    rho, eps = case.fluid.density, case.method.air_density_ratio
+    t = ts["time"]
+    level, start, stop, added, length = _inflow_level(case, t)
+    if not case.probes:
+        raise CaseError("probes", "none", "a filling-tank check needs a probe near the floor")
+    probe = min(case.probes, key=lambda p: p.y)
+    if t[-1] < stop + 0.3:
+        raise CaseError("time.end", case.time.end, f"must reach 0.3 s past the inflow's stop "
+                        f"({stop!r} s) to settle")
+    volume0 = sum(b.n_particles(case.particles.spacing) for b in case.fluid.blocks) \
+        * case.particles.spacing ** 2
+    volume_end = float(ts["mass"][-1]) / rho
+    s = case.particles.spacing
+    volume_err = abs(volume_end - volume0 - added) / added
+    hydro = rho * g * (level - probe.y) + eps * rho * g * (case.tank.height - level)
+    p = ts[f"p_{probe.name}"]
+    rise = rho * g * (level[-1] - level[0])
+    filling = (t >= start + 0.1) & (t <= stop)
+    settled = t >= stop + 0.2
+    rise_err = abs(float(np.mean(p[filling] - hydro[filling]))) / rise
+    settled_err = float(np.max(np.abs(p[settled] - hydro[settled]) / hydro[settled]))
+    return {"probe": probe.name, "inflow_volume_m2": added, "final_level_m": float(level[-1]),
+            "volume_end_m2": volume_end,
+            "figures": {"volume_error": (volume_err, s * length / added),
+                        "filling_pressure_error": (rise_err, FILLING_RISE_TOLERANCE),
+                        "settled_pressure_error": (settled_err, FILLING_SETTLED_TOLERANCE)}}
+
+
+def ritter_outflow(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    if not any(p.kind == "outflow" for p in case.ports):
+        raise CaseError("outflows", "none", "a Ritter outflow check needs an outflow segment")
+    g = math.hypot(*case.physics.gravity)
+    h0 = case.fluid.blocks[0].y1 - case.fluid.blocks[0].y0
+    length = case.fluid.blocks[0].x1 - case.fluid.blocks[0].x0
+    t_end = min(float(ts["time"][-1]), length / math.sqrt(g * h0))
+    t = ts["time"]
+    window = (t >= 0.3) & (t <= t_end)
+    if window.sum() < 5:
+        raise CaseError("time.end", case.time.end, "too short: fewer than 5 rows in the "
+                        "window from 0.3 s to length / sqrt(g H0)")
+    volume = ts["mass"] / case.fluid.density
+    rate = -float(np.polyfit(t[window], volume[window], 1)[0])
+    q = 8.0 / 27.0 * math.sqrt(g) * h0 ** 1.5
+    return {"depth_m": h0, "window_s": [0.3, t_end], "rate_m2_per_s": rate,
+            "ritter_m2_per_s": q,
+            "figures": {"outflow_rate_error": (abs(rate - q) / q, RITTER_TOLERANCE)}}
+
+
+CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
+          "filling_tank": filling_tank, "ritter_outflow": ritter_outflow}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -63,6 +63,12 @@ class Grid:
         self.ghost_width = ghost_width
         # solid obstacles: rows [i0, i1, j0, j1) of cells (set by the simulation)
         self.obstacles = np.zeros((0, 4), dtype=np.int64)
+        # boundary faces [side, k] (gimp_par/boundary.py): kind 1 = prescribed normal
+        # velocity `bvel` (m/s), 0 = open; the simulation replaces them when the case has
+        # inflow or outflow segments
+        nb = max(nxc, nyc)
+        self.bkind = np.repeat(self.wall_flags[:, None], nb, axis=1)
+        self.bvel = np.zeros((4, nb))
         pcomm = PETSc.Comm(comm)
         layout: dict = {}
         if ownership is not None:

@@ -38,6 +38,8 @@ class BlockSeed:
     wavelength: float = 0.0  # m
     phase: float = 0.0  # rad
     omega: float = 0.0  # rad/s: rigid rotation about the block's centre
+    # 1/s: (du/dx, du/dy, dv/dx, dv/dy), a linear field about the block's centre
+    gradient: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
 class Particles:
@@ -149,8 +151,11 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
             floats = np.zeros((cnt, len(FLOAT_FIELDS)))
             floats[:, 0] = (K + 0.5) * s
             floats[:, 1] = (M + 0.5) * s
-            floats[:, 2] = b.u - b.omega * (floats[:, 1] - 0.5 * (b.y0 + b.y1))
-            floats[:, 3] = b.v + b.omega * (floats[:, 0] - 0.5 * (b.x0 + b.x1))
+            dx = floats[:, 0] - 0.5 * (b.x0 + b.x1)
+            dy = floats[:, 1] - 0.5 * (b.y0 + b.y1)
+            a, c, d, e = b.gradient
+            floats[:, 2] = b.u - b.omega * dy + a * dx + c * dy
+            floats[:, 3] = b.v + b.omega * dx + d * dx + e * dy
             floats[:, 5] = density * s * s
             floats[:, 6] = s * s
             ints = np.zeros((cnt, 2), np.int64)

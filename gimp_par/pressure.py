@@ -130,7 +130,8 @@ class PressureSolver:
         rows, cols = self._coo_pattern()
         self.A.setPreallocationCOO(rows, cols)
         self.values = np.zeros(cols.size)
-        closed = bool(np.all(grid.wall_flags == 1))
+        closed = bool(np.all(grid.bkind[:2, : grid.nyc] == 1)
+                      and np.all(grid.bkind[2:, : grid.nxc] == 1))
         self.nullspace = None
         if closed:
             self.nullspace = PETSc.NullSpace().create(constant=True, comm=self.A.getComm())
@@ -196,7 +197,8 @@ class PressureSolver:
             gravity[0],
             gravity[1],
             nu,
-            g.wall_flags,
+            g.bkind,
+            g.bvel,
             noslip,
             g.obstacles,
             self.faces,
@@ -228,7 +230,7 @@ class PressureSolver:
             g.h,
             dt,
             self.rho0,
-            g.wall_flags,
+            g.bkind,
             g.obstacles,
             self.values,
             rhs,
@@ -326,7 +328,8 @@ class PressureSolver:
             g.nyc,
             g.h,
             dt,
-            g.wall_flags,
+            g.bkind,
+            g.bvel,
             g.obstacles,
             state,
         )

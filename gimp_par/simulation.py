@@ -20,13 +20,21 @@ from mpi4py import MPI
 
 from gimp_par import balance
 from gimp_par import diagnostics as diag
+from gimp_par.boundary import Boundary
 from gimp_par.case import Case
 from gimp_par.errors import RunStopped, SimulationError
 from gimp_par.grid import N_STATE_FIELDS, Grid, ghost_width_for
 from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
 from gimp_par.kernels.poisson import max_divergence
 from gimp_par.kernels.sph import lattice_stability
-from gimp_par.particles import BlockSeed, Exchanger, Particles, seed_blocks
+from gimp_par.particles import (
+    FLOAT_FIELDS,
+    INT_FIELDS,
+    BlockSeed,
+    Exchanger,
+    Particles,
+    seed_blocks,
+)
 from gimp_par.pressure import PressureSolver, SolveStats, push_options
 from gimp_par.step import Physics, Stepper, StepResult
 
@@ -63,6 +71,7 @@ class LoopState:
     ksp_its_since_row: list[int] = field(default_factory=list)
     min_distance: float = math.inf
     removed: int = 0
+    injected: int = 0  # particles this rank added through inflows
     max_speed: float = 0.0
     max_div: float = 0.0
     energy0: float | None = None
@@ -82,10 +91,12 @@ class Simulation:
         sph_radius = case.method.sph_radius * s
         self._wall_flags = tuple(WALL_CODES[w] for w in sides)
         self._ghost_width = ghost_width_for(h, sph_radius)
+        self.boundary = Boundary(case.nx_cells, case.ny_cells, h, self._wall_flags,
+                                 case.ports, s, case.n_particles)
         self.grid = self._make_grid(None)
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
-                      b.omega)
+                      b.omega, b.gradient)
             for b in case.fluid.blocks
         ]
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
@@ -126,6 +137,8 @@ class Simulation:
         case = self.case
         grid = Grid(self.comm, case.nx_cells, case.ny_cells, case.grid.cell_size,
                     self._wall_flags, self._ghost_width, ownership)
+        # the boundary's arrays, shared: set_step updates the inflow faces in place
+        grid.bkind, grid.bvel = self.boundary.kind, self.boundary.velocity
         if case.obstacles:
             grid.obstacles = np.array(
                 [[o.i0, o.i1, o.j0, o.j1] for o in case.obstacles], dtype=np.int64
@@ -196,6 +209,13 @@ class Simulation:
         (on if ph.has_viscosity else off).append("viscosity")
         (on if ph.has_sph else off).append("SPH pressure-gradient correction")
         (on if c.obstacles else off).append("obstacles")
+        b = self.boundary
+        (on if b.inflows else off).append(
+            f"inflow ({len(b.inflows)} segment{'s' * (len(b.inflows) != 1)})"
+            if b.inflows else "inflow")
+        (on if b.n_outflows else off).append(
+            f"outflow ({b.n_outflows} segment{'s' * (b.n_outflows != 1)})"
+            if b.n_outflows else "outflow")
         return on, off
 
     def setup_warnings(self) -> list[str]:
@@ -211,6 +231,35 @@ class Simulation:
                     "still water will drift from it; 2.55-2.8 is stable (docs/method.md)"
                 )
         return warnings
+
+    def inject(self, t0: float, t1: float) -> int:
+        """Add the inflow layers due in (t0, t1] that fall in this rank's cells; returns
+        how many this rank added (not collective: every rank computes the same layers)."""
+        b, g, p = self.boundary, self.grid, self.parts
+        layers = b.new_layers(t0, t1)
+        if not layers:
+            return 0
+        x, y, u, v, gid = b.layer_particles(t1, layers)
+        c = g.owned_cells
+        ci = np.floor(x / g.h).astype(np.int64)
+        cj = np.floor(y / g.h).astype(np.int64)
+        mine = (ci >= c.i0) & (ci < c.i1) & (cj >= c.j0) & (cj < c.j1)
+        k = int(mine.sum())
+        if k:
+            s = self.case.particles.spacing
+            floats = np.zeros((k, len(FLOAT_FIELDS)))
+            cols = {name: i for i, name in enumerate(FLOAT_FIELDS)}
+            floats[:, cols["x"]] = x[mine]
+            floats[:, cols["y"]] = y[mine]
+            floats[:, cols["u"]] = u[mine]
+            floats[:, cols["v"]] = v[mine]
+            floats[:, cols["mass"]] = self.case.fluid.density * s * s
+            floats[:, cols["vol"]] = s * s
+            ints = np.zeros((k, len(INT_FIELDS)), np.int64)
+            ints[:, INT_FIELDS.index("gid")] = gid[mine]
+            p.append(floats, ints)
+        self.loop.injected += k
+        return k
 
     def sort_particles(self) -> None:
         """Order the particles by cell (stable): memory locality for the transfers."""
@@ -228,7 +277,8 @@ class Simulation:
             dt = tc.dt
         else:
             h = self.grid.h
-            dt = tc.cfl * h / (self.loop.max_speed + math.sqrt(self._g_abs * h) + 1e-300)
+            speed = max(self.loop.max_speed, self.boundary.max_inflow_speed)
+            dt = tc.cfl * h / (speed + math.sqrt(self._g_abs * h) + 1e-300)
             dt = min(dt, tc.dt_max, self.case.viscous_dt_limit)
             if dt < tc.dt_min:
                 raise SimulationError(
@@ -453,13 +503,16 @@ class Simulation:
             raise RunStopped(self.stop_signal, path)
 
     def _check_energy(self, row: dict[str, float | int]) -> None:
-        """Stop with energy_growth if KE + PE rose without a source (same on every rank)."""
+        """Stop with energy_growth if KE + PE rose without a source (same on every rank);
+        a case with inflows has one, and is not checked."""
         e = float(row["kinetic_energy"]) + float(row["potential_energy"])
         lp = self.loop
         if lp.energy0 is None:
             lp.energy0 = e
         lp.ke_max = max(lp.ke_max, float(row["kinetic_energy"]))
         scale = max(abs(lp.energy0), lp.ke_max, 1e-300)
+        if self.boundary.inflows:
+            return  # an inflow is an energy source (kinetic, potential and pressure work)
         if e - lp.energy0 > ENERGY_GROWTH_LIMIT * scale:
             raise SimulationError(
                 "energy_growth",
@@ -484,7 +537,12 @@ class Simulation:
         dt = self.choose_dt()
         if lp.step % ALIGN_STEPS == 0:
             self.solver.fresh_setup_next = True
+        self.boundary.set_step(lp.t, dt)
         res = self.stepper.step(dt)
+        if self.boundary.inflows:
+            t0 = time.perf_counter()
+            self.inject(lp.t, lp.t + dt)
+            self.stepper.timers.add("inflow", t0)
         lp.t += dt
         lp.step += 1
         self._last_dt = dt

@@ -250,9 +250,10 @@ class Stepper:
                 self.nbins[1],
                 self.cell_start,
                 order,
-                g.wall_flags,
+                g.bkind,
                 lx,
                 ly,
+                g.h,
                 ph.rho0,
                 ph.gravity[0],
                 ph.gravity[1],
@@ -302,14 +303,15 @@ class Stepper:
             ph.beta if ph.has_sph else 1.0,
             self.half_width,
             ph.wall_beta_width,
-            g.wall_flags,
+            g.bkind,
             self.noslip,
             lx,
             ly,
+            g.h,
         )
         keep = self.work("keep", n, np.bool_)
         removed = advance_particles(
-            p.x, p.y, p.u, p.v, n, dt, self.half_width, g.wall_flags, lx, ly, keep
+            p.x, p.y, p.u, p.v, n, dt, self.half_width, g.bkind, lx, ly, g.h, keep
         )
         if g.obstacles.shape[0]:
             keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width, self.obstacle_rects)
@@ -339,21 +341,18 @@ def light_phase_level(state: np.ndarray, grid: Grid, eps_rho: float,
 
 
 def light_phase_reference(grid: Grid, gravity: tuple[float, float]) -> float | None:
-    """Potential -g.x (m^2/s^2) of the highest point of the open sides; None if closed.
+    """Potential -g.x (m^2/s^2) of the highest point of the open boundary faces (open
+    sides and outflow segments); None if the tank is closed.
 
     The light phase's hydrostatic pressure at x is eps rho0 (ref + g.x), zero there.
     """
     lx, ly = grid.length
-    corners = {
-        0: [(0.0, 0.0), (0.0, ly)],
-        1: [(lx, 0.0), (lx, ly)],
-        2: [(0.0, 0.0), (lx, 0.0)],
-        3: [(0.0, ly), (lx, ly)],
-    }
-    pot = [
-        -(gravity[0] * cx + gravity[1] * cy)
-        for side, pts in corners.items()
-        if grid.wall_flags[side] == 0
-        for cx, cy in pts
-    ]
+    h = grid.h
+    pot = []
+    for side in range(4):
+        n = grid.nyc if side < 2 else grid.nxc
+        for k in np.flatnonzero(grid.bkind[side, :n] == 0):
+            for e in (k * h, (k + 1) * h):
+                cx, cy = {0: (0.0, e), 1: (lx, e), 2: (e, 0.0), 3: (e, ly)}[side]
+                pot.append(-(gravity[0] * cx + gravity[1] * cy))
     return max(pot) if pot else None

@@ -608,11 +608,41 @@ def test_preset_case_file():
     ("surface_amplitude = 0.01\n", "fluid.blocks[0].surface_wavelength"),
     ("surface_amplitude = 0.05\nsurface_wavelength = 0.1\n", "fluid.blocks[0].surface_amplitude"),
     ("surface_amplitude = -0.01\n", "fluid.blocks[0].surface_amplitude"),
+    ("velocity_gradient = [1.0, 0.0, 0.0, 0.0]\n", "fluid.blocks[0].velocity_gradient"),
+    ("velocity_gradient = [1.0, 0.0, 0.0]\n", "fluid.blocks[0].velocity_gradient"),
+    ("velocity_gradient = [0.0, 2000.0, 0.0, 0.0]\n", "fluid.blocks[0].velocity_gradient"),
 ])
 def test_wavy_block_errors(extra, key):
     text = MINIMAL.replace("y = [0, 0.04]\n", "y = [0, 0.04]\n" + extra)
     e = error(text)
     assert e.key == key
+
+
+def test_linear_velocity_field_is_seeded():
+    """velocity_gradient adds `grad . (x - centre)` to the uniform velocity; the rotation
+    [0, -w, w, 0] seeds what angular_velocity = w does."""
+    import numpy as np
+    from mpi4py import MPI
+
+    from gimp_par.simulation import Simulation
+
+    def seeded(extra):
+        text = MINIMAL.replace("y = [0, 0.04]\n", "y = [0, 0.04]\nvelocity = [0.1, 0.2]\n"
+                               + extra)
+        sim = Simulation(parse_case(text), MPI.COMM_SELF)
+        p = sim.parts
+        out = p.x.copy(), p.y.copy(), p.u.copy(), p.v.copy()
+        sim.destroy()
+        return out
+
+    x, y, u, v = seeded("velocity_gradient = [0.5, 2.0, -3.0, -0.5]\n")
+    b = parse_case(MINIMAL).fluid.blocks[0]
+    dx, dy = x - 0.5 * (b.x0 + b.x1), y - 0.5 * (b.y0 + b.y1)
+    assert np.allclose(u, 0.1 + 0.5 * dx + 2.0 * dy, rtol=0, atol=1e-15)
+    assert np.allclose(v, 0.2 - 3.0 * dx - 0.5 * dy, rtol=0, atol=1e-15)
+    rot = seeded("velocity_gradient = [0.0, -4.0, 4.0, 0.0]\n")
+    ang = seeded("angular_velocity = 4.0\n")
+    assert all(np.allclose(a, b, rtol=0, atol=1e-15) for a, b in zip(rot, ang, strict=True))
 
 
 def test_wavy_block_counts_particles_below_the_top():

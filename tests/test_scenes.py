@@ -149,3 +149,95 @@ def test_dam_break_over_an_obstacle(comm: MPI.Comm) -> None:
     assert beyond > 0.05
     assert max(r["ksp_its_max"] for r in rows) <= 100
     sim.destroy()
+
+
+def test_filling_tank_against_hydrostatics(comm: MPI.Comm) -> None:
+    """cases/filling_tank.toml as it is (40 x 40 cells, 2 x 2 per cell): every inflowed
+    particle arrives and none is lost, the bottom pressure follows the rising level
+    (measured: mean deviation 4.7% of the rise, 1.1% once settled), and the run lists the
+    inflow among what it models."""
+    case = load_case(ROOT / "cases/filling_tank.toml", [])
+    from helpers import Rows
+
+    from gimp_par.simulation import Simulation
+
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    on, off = sim.modelled_terms()
+    assert "inflow (1 segment)" in on and "outflow" in off
+    sim.run(progress=False)
+    res = checks.filling_tank(sim.case, series(out.rows))
+    for name, (value, tol) in res["figures"].items():
+        assert value <= tol, (name, value, tol)
+    n_in = comm.allreduce(sim.loop.injected)
+    assert n_in == round(0.25 * 0.02 * 0.8 / 0.0025**2)  # 320 layers' worth of particles
+    gids = np.concatenate(comm.allgather(sim.parts.gid))
+    assert np.unique(gids).size == gids.size == case.n_particles + n_in
+    sim.destroy()
+
+
+def test_ritter_outflow_rate(comm: MPI.Comm) -> None:
+    """cases/ritter_outflow.toml at 10 cells of depth, to 1.0 s: the outflow rate within
+    3% of Ritter's (8/27) sqrt(g) H0^1.5 (measured +1.6%; +1.1% at 20 cells)."""
+    sim, rows = run_case(comm, "cases/ritter_outflow.toml",
+                         ["grid.cell_size=0.005", "particles.spacing=0.005", "time.end=1.0"])
+    res = checks.ritter_outflow(sim.case, series(rows))
+    err, tol = res["figures"]["outflow_rate_error"]
+    assert err <= tol
+    assert rows[-1]["removed"] > 0 and rows[-1]["mass"] < rows[0]["mass"]
+    sim.destroy()
+
+
+THROUGH = """
+name = "through"
+[tank]
+width = 0.3
+height = 0.15
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.01
+[particles]
+spacing = 0.005
+[[fluid.blocks]]
+x = [0.0, 0.3]
+y = [0.0, 0.04]
+[[inflows]]
+side = "left"
+range = [0.0, 0.02]
+speed = 0.4
+[[outflows]]
+side = "right"
+range = [0.0, 0.02]
+[time]
+end = 0.25
+cfl = 0.5
+[output]
+timeseries_interval = 0.01
+"""
+
+
+def test_inflow_and_outflow_on_one_and_two_ranks(comm: MPI.Comm) -> None:
+    """A channel with an inflow and an outflow, on the ranks of the run and on each rank
+    alone (COMM_SELF): the same particles (by id) at the same places within solver
+    tolerance, and the same numbers in and out. On 1 rank both are serial runs."""
+    from helpers import Rows
+
+    from gimp_par.case import parse_case
+    from gimp_par.simulation import Simulation
+
+    results = []
+    for c in (comm, MPI.COMM_SELF):
+        sim = Simulation(parse_case(THROUGH, "through.toml"), c, Rows())
+        sim.run(progress=False)
+        p = sim.parts
+        gid = np.concatenate(c.allgather(p.gid.copy()))
+        order = np.argsort(gid)
+        xy = np.stack([np.concatenate(c.allgather(a.copy())) for a in (p.x, p.y)], 1)
+        results.append((gid[order], xy[order], c.allreduce(sim.loop.injected),
+                        c.allreduce(sim.loop.removed)))
+        sim.destroy()
+    (g1, xy1, in1, out1), (g2, xy2, in2, out2) = results
+    assert in1 == in2 > 0 and out1 == out2 > 0
+    assert np.array_equal(g1, g2)
+    assert np.max(np.abs(xy1 - xy2)) <= 1e-7

@@ -19,6 +19,12 @@ def lattice(nx, ny, s, x0=0.0, y0=0.0):
     return gx.ravel().copy(), gy.ravel().copy()
 
 
+def boundary_kinds(walls, lx, ly, h):
+    """The per-face boundary kinds of sides that are walls or open as a whole."""
+    n = max(round(lx / h), round(ly / h), 1)
+    return np.repeat(np.asarray(walls, np.int64)[:, None], n, axis=1)
+
+
 def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, -G)):
     """Cell list over [-radius, lx+radius] x [-radius, ly+radius], then the gradient."""
     n = len(x)
@@ -34,7 +40,7 @@ def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, 
     oy = np.full(n, np.nan)
     dmin = sph.sph_pressure_gradient(
         x, y, p, vol, n_own, n, radius, cell, x0, y0, ncx, ncy, cs, co,
-        np.asarray(walls, np.int64), lx, ly, rho0, g[0], g[1], ox, oy)
+        boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], ox, oy)
     return ox, oy, dmin
 
 

@@ -20,17 +20,31 @@ def _ramp(d: float, half_width: float, ramp_width: float, beta: float) -> float:
 
 
 @nb.njit(cache=True)
+def side_faces(x: float, y: float, bkind: np.ndarray, lx: float, ly: float, h: float
+               ) -> tuple[int, int, int, int]:
+    """Kinds (1 = prescribed velocity, 0 = open; gimp_par/boundary.py) of the left,
+    right, bottom and top boundary faces level with the point (x, y) (m)."""
+    nx = int(lx / h + 0.5)
+    ny = int(ly / h + 0.5)
+    ki = min(max(int(x / h), 0), nx - 1)
+    kj = min(max(int(y / h), 0), ny - 1)
+    return bkind[0, kj], bkind[1, kj], bkind[2, ki], bkind[3, ki]
+
+
+@nb.njit(cache=True)
 def component_wall_distances(
-    x: float, y: float, walls: np.ndarray, noslip: np.ndarray, lx: float, ly: float
+    x: float, y: float, bkind: np.ndarray, noslip: np.ndarray, lx: float, ly: float,
+    h: float,
 ) -> tuple[float, float]:
     """Distances (m) to the nearest wall that prescribes u, and the nearest that prescribes v.
 
     On the MAC grid a wall prescribes its normal velocity (u on left/right walls, v on
-    bottom/top); a no-slip wall prescribes the tangential one too. Open sides prescribe
-    nothing.
+    bottom/top; inflow faces too); a no-slip wall prescribes the tangential one too.
+    Open faces prescribe nothing. The boundary face level with the point counts.
     """
     du = np.inf
     dv = np.inf
+    walls = side_faces(x, y, bkind, lx, ly, h)
     if walls[0] == 1:
         du = min(du, x)
         if noslip[0] == 1:
@@ -69,10 +83,11 @@ def blend_velocities(
     beta: float,
     half_width: float,
     ramp_width: float,
-    walls: np.ndarray,
+    bkind: np.ndarray,
     noslip: np.ndarray,
     lx: float,
     ly: float,
+    h: float,
 ) -> None:
     """v = beta_a v_MPM + (1 - beta_a) v_SPH in place, v_SPH = v + dt (g - grad p / rho).
 
@@ -85,7 +100,7 @@ def blend_velocities(
             u[a] = u_mpm[a]
             v[a] = v_mpm[a]
             continue
-        du, dv = component_wall_distances(x[a], y[a], walls, noslip, lx, ly)
+        du, dv = component_wall_distances(x[a], y[a], bkind, noslip, lx, ly, h)
         bu = _ramp(du, half_width, ramp_width, beta)
         bv = _ramp(dv, half_width, ramp_width, beta)
         rho = mass[a] / vol[a]
@@ -104,19 +119,22 @@ def advance_particles(
     n: int,
     dt: float,
     half_width: float,
-    walls: np.ndarray,
+    bkind: np.ndarray,
     lx: float,
     ly: float,
+    h: float,
     keep: np.ndarray,
 ) -> int:
     """x += dt v. At a wall the particle's domain stays inside the tank and its velocity
-    into the wall is removed; a particle whose centre crosses an open side leaves the run
-    (keep[a] = False). Returns the number removed."""
+    into the wall is removed; a particle whose centre crosses an open face leaves the run
+    (keep[a] = False). The boundary face level with the new position decides (bkind,
+    gimp_par/boundary.py). Returns the number removed."""
     removed = 0
     for a in range(n):
         xa = x[a] + dt * u[a]
         ya = y[a] + dt * v[a]
         k = True
+        walls = side_faces(xa, ya, bkind, lx, ly, h)
         if xa < half_width:
             if walls[0] == 1:
                 xa = half_width

@@ -7,7 +7,9 @@ cell c, with k_f = rho0 / rho_f on each face f of c that is an unknown,
     sum_f k_f (p_c - p_nb(f)) = -(rho0 h / dt) * (u*_E - u*_W + v*_N - v*_S)
 
 (p_nb = 0 and k_f doubled on an open-boundary face: p = 0 on the boundary itself;
-wall faces are not unknowns and carry their prescribed velocity 0), and afterwards
+boundary faces that prescribe their velocity (walls: 0, inflow segments: the inflow
+speed; `bkind`/`bvel`, gimp_par/boundary.py) and obstacle faces are not unknowns), and
+afterwards
 v_f = v*_f - dt / rho_f * (G p)_f. Face arrays are local ghosted `[jl, il]` arrays
 (design.md); a face's density is the P2G mass density with the light-phase floor.
 """
@@ -49,6 +51,28 @@ def v_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
 
 
 @nb.njit(cache=True)
+def u_face_prescribed(i: int, j: int, nxc: int, bkind: np.ndarray, bvel: np.ndarray,
+                      obstacles: np.ndarray) -> tuple[bool, float]:
+    """Whether the u face (i, j) prescribes its velocity, and that velocity (m/s)."""
+    if i == 0 and bkind[0, j] == 1:
+        return True, bvel[0, j]
+    if i == nxc and bkind[1, j] == 1:
+        return True, bvel[1, j]
+    return u_face_solid(i, j, obstacles), 0.0
+
+
+@nb.njit(cache=True)
+def v_face_prescribed(i: int, j: int, nyc: int, bkind: np.ndarray, bvel: np.ndarray,
+                      obstacles: np.ndarray) -> tuple[bool, float]:
+    """Whether the v face (i, j) prescribes its velocity, and that velocity (m/s)."""
+    if j == 0 and bkind[2, i] == 1:
+        return True, bvel[2, i]
+    if j == nyc and bkind[3, i] == 1:
+        return True, bvel[3, i]
+    return v_face_solid(i, j, obstacles), 0.0
+
+
+@nb.njit(cache=True)
 def _ghost_tangential(value: float, noslip: int) -> float:
     """Mirror value of a tangential velocity across a wall (no-slip: -u, free-slip/open: u)."""
     return -value if noslip == 1 else value
@@ -68,7 +92,8 @@ def face_velocities(
     gx: float,
     gy: float,
     nu: float,
-    walls: np.ndarray,
+    bkind: np.ndarray,
+    bvel: np.ndarray,
     noslip: np.ndarray,
     obstacles: np.ndarray,
     faces: np.ndarray,
@@ -79,8 +104,9 @@ def face_velocities(
 
     acc: summed P2G fields (gny, gnx, 5); prev: last step's state (gny, gnx, 8), whose
     S_UNEW/S_VNEW keep the light phase's velocity (air memory); air_mass = rho_min h^2
-    (kg per unit depth); nu kinematic viscosity (m^2/s, 0 = not modelled); walls/noslip:
-    flags for left, right, bottom, top. Writes `faces` (gny, gnx, N_FACE_FIELDS).
+    (kg per unit depth); nu kinematic viscosity (m^2/s, 0 = not modelled); bkind/bvel:
+    the boundary faces (gimp_par/boundary.py); noslip: flags for left, right, bottom,
+    top. Writes `faces` (gny, gnx, N_FACE_FIELDS).
     """
     gny, gnx = acc.shape[0], acc.shape[1]
     h2 = h * h
@@ -94,12 +120,11 @@ def face_velocities(
                 mom = acc[jl, il, F_PU]
                 m_air = air_mass - m if m < air_mass else 0.0
                 u_old = (mom + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
-                wall = ((i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
-                        or u_face_solid(i, j, obstacles))
+                wall, u_wall = u_face_prescribed(i, j, nxc, bkind, bvel, obstacles)
                 faces[jl, il, FA_RHO_U] = (m + m_air) / h2
                 if wall:
-                    faces[jl, il, FA_UOLD] = mom / m if m > 0.0 else 0.0
-                    faces[jl, il, FA_USTAR] = 0.0
+                    faces[jl, il, FA_UOLD] = mom / m if m > 0.0 else u_wall
+                    faces[jl, il, FA_USTAR] = u_wall
                     faces[jl, il, FA_UW] = 1.0
                 else:
                     us = u_old + dt * gx
@@ -138,12 +163,11 @@ def face_velocities(
                 mom = acc[jl, il, F_PV]
                 m_air = air_mass - m if m < air_mass else 0.0
                 v_old = (mom + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
-                wall = ((j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
-                        or v_face_solid(i, j, obstacles))
+                wall, v_wall = v_face_prescribed(i, j, nyc, bkind, bvel, obstacles)
                 faces[jl, il, FA_RHO_V] = (m + m_air) / h2
                 if wall:
-                    faces[jl, il, FA_VOLD] = mom / m if m > 0.0 else 0.0
-                    faces[jl, il, FA_VSTAR] = 0.0
+                    faces[jl, il, FA_VOLD] = mom / m if m > 0.0 else v_wall
+                    faces[jl, il, FA_VSTAR] = v_wall
                     faces[jl, il, FA_VW] = 1.0
                 else:
                     vs = v_old + dt * gy
@@ -209,7 +233,7 @@ def assemble(
     h: float,
     dt: float,
     rho0: float,
-    walls: np.ndarray,
+    bkind: np.ndarray,
     obstacles: np.ndarray,
     values: np.ndarray,
     rhs: np.ndarray,
@@ -248,14 +272,14 @@ def assemble(
                 values[pos] = -ks
                 pos += 1
                 diag += ks
-            elif walls[2] == 0:
+            elif bkind[2, i] == 0:
                 diag += 2.0 * ks
             # west
             if i > 0:
                 values[pos] = -kw
                 pos += 1
                 diag += kw
-            elif walls[0] == 0:
+            elif bkind[0, j] == 0:
                 diag += 2.0 * kw
             cpos = pos
             pos += 1
@@ -264,14 +288,14 @@ def assemble(
                 values[pos] = -ke
                 pos += 1
                 diag += ke
-            elif walls[1] == 0:
+            elif bkind[1, j] == 0:
                 diag += 2.0 * ke
             # north
             if j < nyc - 1:
                 values[pos] = -kn
                 pos += 1
                 diag += kn
-            elif walls[3] == 0:
+            elif bkind[3, i] == 0:
                 diag += 2.0 * kn
             values[cpos] = 1.0 if solid else diag
             div = (
@@ -301,7 +325,8 @@ def project(
     nyc: int,
     h: float,
     dt: float,
-    walls: np.ndarray,
+    bkind: np.ndarray,
+    bvel: np.ndarray,
     obstacles: np.ndarray,
     state: np.ndarray,
 ) -> None:
@@ -317,10 +342,9 @@ def project(
             so = state[j - nj0, i - ni0]
             # u face
             if i <= nxc and j < nyc:
-                wall = ((i == 0 and walls[0] == 1) or (i == nxc and walls[1] == 1)
-                        or u_face_solid(i, j, obstacles))
+                wall, u_wall = u_face_prescribed(i, j, nxc, bkind, bvel, obstacles)
                 if wall:
-                    unew = 0.0
+                    unew = u_wall
                 else:
                     if i == 0:
                         grad = pres[j - pj0, i - pi0] / (0.5 * h)
@@ -338,10 +362,9 @@ def project(
                 so[S_UW] = 0.0
             # v face
             if i < nxc and j <= nyc:
-                wall = ((j == 0 and walls[2] == 1) or (j == nyc and walls[3] == 1)
-                        or v_face_solid(i, j, obstacles))
+                wall, v_wall = v_face_prescribed(i, j, nyc, bkind, bvel, obstacles)
                 if wall:
-                    vnew = 0.0
+                    vnew = v_wall
                 else:
                     if j == 0:
                         grad = pres[j - pj0, i - pi0] / (0.5 * h)

@@ -18,6 +18,7 @@ import numpy as np
 
 # State field indices of docs/design.md: S_P = 6 cell pressure (Pa), S_MC = 7 cell mass
 from gimp_par.kernels.gimp import S_MC, S_P
+from gimp_par.kernels.motion import side_faces
 
 # Relative determinant below which the 3x3 least-squares normal matrix counts as
 # singular (det / product of its diagonal, a number in [0, 1] for an SPD matrix).
@@ -249,15 +250,17 @@ def _image_sum(a, mx, cx, my, cy, real, x, y, p, vol, r2max, hs, cell, x0, y0,
 
 @numba.njit(cache=True)
 def sph_pressure_gradient(x, y, p, vol, n_own, n_all, radius, cell, x0, y0, ncx, ncy,
-                          cell_start, cell_order, walls, lx, ly, rho0, gx, gy,
+                          cell_start, cell_order, bkind, lx, ly, h, rho0, gx, gy,
                           out_gx, out_gy):
     """SPH pressure gradient (Pa/m), METHOD.md eq. 7, for the owned particles.
 
     <grad p>_a = sum_b (p_a + p_b) dW/dr(r_ab, radius/3) (x_a - x_b)/r_ab V_b over
     b != a within ``radius`` (m): owned 0..n_own-1 and ghosts n_own..n_all-1, all in
     the cell list (bin side ``cell`` >= radius, see build_cell_list). p absolute (Pa),
-    vol V_b (m^2). walls (int64[4]: left, right, bottom, top; 1 = wall) at x = 0, lx,
-    y = 0, ly (m): each wall within the radius of a adds the mirror images b' of all
+    vol V_b (m^2). bkind (int64[4, n]: boundary faces of the left, right, bottom, top
+    sides, 1 = prescribed velocity; gimp_par/boundary.py) at x = 0, lx, y = 0, ly (m),
+    faces of side h: each wall (the face level with a) within the radius of a adds the
+    mirror images b' of all
     particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0 in
     kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
     Writes out_gx[a], out_gy[a] for a < n_own. Returns the smallest distance (m)
@@ -274,6 +277,7 @@ def sph_pressure_gradient(x, y, p, vol, n_own, n_all, radius, cell, x0, y0, ncx,
                                   rho0, gx, gy)
         if rmin < dmin:
             dmin = rmin
+        walls = side_faces(x[a], y[a], bkind, lx, ly, h)
         # images: per axis 0 = none, 1 = low wall (x=0 / y=0), 2 = high wall (lx / ly);
         # every combination of reachable walls, one reflection per axis at most
         # (corners give the doubly reflected images)
