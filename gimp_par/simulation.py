@@ -70,8 +70,7 @@ class LoopState:
     last_stats: SolveStats | None = None
     ksp_its_since_row: list[int] = field(default_factory=list)
     min_distance: float = math.inf
-    removed: int = 0
-    injected: int = 0  # particles this rank added through inflows
+    injected: int = 0  # particles added through inflows, on all ranks (the same count)
     max_speed: float = 0.0
     max_div: float = 0.0
     energy0: float | None = None
@@ -234,7 +233,8 @@ class Simulation:
 
     def inject(self, t0: float, t1: float) -> int:
         """Add the inflow layers due in (t0, t1] that fall in this rank's cells; returns
-        how many this rank added (not collective: every rank computes the same layers)."""
+        how many this rank added (not collective: every rank computes the same layers,
+        and `loop.injected` counts all of them, the same on every rank)."""
         b, g, p = self.boundary, self.grid, self.parts
         layers = b.new_layers(t0, t1)
         if not layers:
@@ -258,7 +258,7 @@ class Simulation:
             ints = np.zeros((k, len(INT_FIELDS)), np.int64)
             ints[:, INT_FIELDS.index("gid")] = gid[mine]
             p.append(floats, ints)
-        self.loop.injected += k
+        self.loop.injected += int(gid.size)
         return k
 
     def sort_particles(self) -> None:
@@ -342,7 +342,9 @@ class Simulation:
         md = comm.allreduce(lp.min_distance, op=MPI.MIN)
         mdiv = comm.allreduce(lp.max_div, op=MPI.MAX)
         n_tot = comm.allreduce(p.n, op=MPI.SUM)
-        removed = comm.allreduce(lp.removed, op=MPI.SUM)
+        # particles leave only through open faces (a lost one stops the run), so the
+        # count removed needs no per-rank counter, which a checkpoint could not restore
+        removed = c.n_particles + lp.injected - n_tot
         its = lp.ksp_its_since_row or [0]
         row: dict[str, float | int] = {
             "time": lp.t,
@@ -549,7 +551,6 @@ class Simulation:
         lp.last_stats = res.solve
         lp.ksp_its_since_row.append(res.solve.iterations)
         lp.min_distance = res.min_distance
-        lp.removed += res.removed
         if res.solve.fallback:
             log(self.comm, f"warning: step {lp.step}: CG+GAMG failed; solved with the CG+ICC "
                            f"fallback ({res.solve.iterations} iterations)")

@@ -169,7 +169,7 @@ def test_filling_tank_against_hydrostatics(comm: MPI.Comm) -> None:
     res = checks.filling_tank(sim.case, series(out.rows))
     for name, (value, tol) in res["figures"].items():
         assert value <= tol, (name, value, tol)
-    n_in = comm.allreduce(sim.loop.injected)
+    n_in = sim.loop.injected
     assert n_in == round(0.25 * 0.02 * 0.8 / 0.0025**2)  # 320 layers' worth of particles
     gids = np.concatenate(comm.allgather(sim.parts.gid))
     assert np.unique(gids).size == gids.size == case.n_particles + n_in
@@ -228,14 +228,14 @@ def test_inflow_and_outflow_on_one_and_two_ranks(comm: MPI.Comm) -> None:
 
     results = []
     for c in (comm, MPI.COMM_SELF):
-        sim = Simulation(parse_case(THROUGH, "through.toml"), c, Rows())
+        rows = Rows()
+        sim = Simulation(parse_case(THROUGH, "through.toml"), c, rows)
         sim.run(progress=False)
         p = sim.parts
         gid = np.concatenate(c.allgather(p.gid.copy()))
         order = np.argsort(gid)
         xy = np.stack([np.concatenate(c.allgather(a.copy())) for a in (p.x, p.y)], 1)
-        results.append((gid[order], xy[order], c.allreduce(sim.loop.injected),
-                        c.allreduce(sim.loop.removed)))
+        results.append((gid[order], xy[order], sim.loop.injected, rows.rows[-1]["removed"]))
         sim.destroy()
     (g1, xy1, in1, out1), (g2, xy2, in2, out2) = results
     assert in1 == in2 > 0 and out1 == out2 > 0
