@@ -148,6 +148,21 @@ def test_dam_break_over_an_obstacle(comm: MPI.Comm) -> None:
     beyond = comm.allreduce(int(np.sum(p.x > ob.x1))) / sim.case.n_particles
     assert beyond > 0.05
     assert max(r["ksp_its_max"] for r in rows) <= 100
+    # until it reaches the block the surge front is the plain dam break's: against Martin
+    # & Moyce (shifted by the usual onset, T 0.175) at the points with Z below the block's
+    # upstream side (measured: mean 3.1% here, 5.5% at a/h = 40, where the case without
+    # the block has 6.0% over the same points)
+    from gimp_par import validate
+
+    a = 0.146
+    t = np.array([r["time"] for r in rows])
+    z = np.array([r["front"] for r in rows]) / a
+    T = t * np.sqrt(2 * 9.8 / a)
+    ref = validate.load_reference(validate.MM_FRONT)
+    before = ref[(ref[:, 1] < ob.x0 / a) & (ref[:, 0] > 0)]
+    errors = np.abs(np.interp(before[:, 0] - validate.GATE_SHIFT_T, T, z) - before[:, 1]) \
+        / before[:, 1]
+    assert before.shape[0] >= 4 and np.mean(errors) <= 0.08, errors
     sim.destroy()
 
 
