@@ -16,6 +16,7 @@ import numpy as np
 from mpi4py import MPI
 
 from gimp_par.grid import Grid
+from gimp_par.kernels.motion import compact, particle_owners
 
 FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol")
 INT_FIELDS = ("gid", "mat")
@@ -94,11 +95,12 @@ class Particles:
         return floats, ints
 
     def keep(self, mask: np.ndarray) -> None:
-        """Keep only the particles where `mask` is true, in their present order."""
-        m = int(mask.sum())
+        """Keep only the particles where `mask` is true, in their present order (in
+        place, no temporaries)."""
+        m = self.n
         for store in (self._f, self._i):
             for a in store.values():
-                a[:m] = a[: self.n][mask]
+                m = compact(a, mask, self.n)
         self.n = m
 
     def permute(self, order: np.ndarray) -> None:
@@ -178,6 +180,10 @@ class Exchanger:
         self._nb_index = np.full(self.comm.Get_size(), -1, np.int64)
         for k, r in enumerate(self.neighbours):
             self._nb_index[r] = k
+        # the cell ranges of the ranks, and a per-particle owner array reused every step
+        self._edges_x = np.asarray(grid.cell_ranges_x, np.int64)
+        self._edges_y = np.asarray(grid.cell_ranges_y, np.int64)
+        self._owner = np.zeros(0, np.int64)
         # ghost copies: owned first, then ghosts, for the SPH kernel
         self.ghost = {k: np.zeros(0) for k in GHOST_FIELDS}
         self.n_ghost = 0
@@ -221,15 +227,17 @@ class Exchanger:
         treat a non-zero global count as a failure.
         """
         g = self.grid
-        ci = np.floor(parts.x / g.h).astype(np.int64)
-        cj = np.floor(parts.y / g.h).astype(np.int64)
-        np.clip(ci, 0, g.nxc - 1, out=ci)
-        np.clip(cj, 0, g.nyc - 1, out=cj)
-        owner = g.owner_of_cells(ci, cj)
-        leaving = owner != self.rank
+        if self._owner.size < parts.n:
+            self._owner = np.zeros(parts.n * 5 // 4 + 16, np.int64)
+        owner = self._owner[: parts.n]
+        n_leaving = particle_owners(parts.x, parts.y, parts.n, g.h, g.nxc, g.nyc,
+                                    self._edges_x, self._edges_y, self.rank, owner)
         if not self.neighbours:
-            parts.keep(~leaving)
-            return int(leaving.sum())
+            if n_leaving:
+                parts.keep(owner == self.rank)
+            return n_leaving
+        # the neighbours exchange counts even when nothing leaves (each waits for them)
+        leaving = owner != self.rank
         nb = self._nb_index[owner[leaving]]
         lost = int((nb < 0).sum())
         idx_leaving = np.flatnonzero(leaving)
@@ -238,7 +246,8 @@ class Exchanger:
             f, i = parts.pack(idx_leaving[nb == k])
             out_f.append(f)
             out_i.append(i)
-        parts.keep(~leaving)
+        if n_leaving:
+            parts.keep(~leaving)
         in_f, in_i = self._exchange(out_f, out_i)
         assert in_i is not None
         for f, i in zip(in_f, in_i, strict=True):

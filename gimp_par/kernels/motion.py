@@ -209,3 +209,51 @@ def keep_out_of_obstacles(
                     v[a] = max(v[a], 0.0)
                 moved += 1
     return moved
+
+
+@nb.njit(cache=True)
+def particle_owners(
+    x: np.ndarray,
+    y: np.ndarray,
+    n: int,
+    h: float,
+    nxc: int,
+    nyc: int,
+    edges_x: np.ndarray,
+    edges_y: np.ndarray,
+    rank: int,
+    owner: np.ndarray,
+) -> int:
+    """owner[a] = the rank owning particle a's cell `(floor(x/h), floor(y/h))`, clamped to
+    the tank; ranks in PETSc order (i fastest) over the cell ranges `edges_x`, `edges_y`
+    (cumulative starts, ending with nxc / nyc; int64). Returns how many are not `rank`'s.
+    """
+    px = edges_x.shape[0] - 1
+    py = edges_y.shape[0] - 1
+    leaving = 0
+    for a in range(n):
+        ci = min(max(int(np.floor(x[a] / h)), 0), nxc - 1)
+        cj = min(max(int(np.floor(y[a] / h)), 0), nyc - 1)
+        ri = 0
+        while ri < px - 1 and ci >= edges_x[ri + 1]:
+            ri += 1
+        rj = 0
+        while rj < py - 1 and cj >= edges_y[rj + 1]:
+            rj += 1
+        r = ri + px * rj
+        owner[a] = r
+        if r != rank:
+            leaving += 1
+    return leaving
+
+
+@nb.njit(cache=True)
+def compact(a: np.ndarray, keep: np.ndarray, n: int) -> int:
+    """Move the entries a[i], i < n, with keep[i] to the front of `a`, in order, in place;
+    returns how many were kept."""
+    m = 0
+    for i in range(n):
+        if keep[i]:
+            a[m] = a[i]
+            m += 1
+    return m
