@@ -638,8 +638,9 @@ SCHEMA: tuple[Table, ...] = (
           "through the segment at the given speed, normal to the side: the segment's faces "
           "prescribe that velocity (walls for the pressure solve) and particles enter in "
           "layers one spacing apart, with the inflow speed and the fluid's density. The "
-          "segment must lie on cell faces; segments on one side must not overlap; the tank "
-          "needs an open side or an outflow for the fluid to leave or rise into.", (
+          "segment must lie on cell faces, next to fluid cells (not an obstacle's); segments "
+          "on one side must not overlap; the tank needs an open side or an outflow for the "
+          "fluid to leave or rise into.", (
         Key("side", STR, REQUIRED, "The side the fluid enters through.",
             check=one_of(*WALL_SIDES_)),
         Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on the left and right "
@@ -1012,6 +1013,18 @@ def _build(values: dict[str, Any], source: str, text: str,
                     raise CaseError(f"{where}.stop", stop, f"must be > start = {start!r}")
                 port = Port("inflow", side, lo, hi, ks[0], ks[1], float(e["speed"]),
                             start, stop)
+                # the cells the particles enter must be fluid cells, not an obstacle's
+                nx_, ny_ = round(width / h), round(height / h)
+                for j_, ob in enumerate(obstacles):
+                    if side in ("left", "right"):
+                        ci = 0 if side == "left" else nx_ - 1
+                        hit = ob.i0 <= ci < ob.i1 and min(ob.j1, ks[1]) > max(ob.j0, ks[0])
+                    else:
+                        cj = 0 if side == "bottom" else ny_ - 1
+                        hit = ob.j0 <= cj < ob.j1 and min(ob.i1, ks[1]) > max(ob.i0, ks[0])
+                    if hit:
+                        raise CaseError(f"{where}.range", [lo, hi], f"enters obstacles[{j_}] "
+                                        "(the cells next to the segment must be fluid)")
             for j, other in enumerate(ports):
                 if other.side == side and min(other.k1, port.k1) > max(other.k0, port.k0):
                     name = f"{other.kind}s[{sum(q.kind == other.kind for q in ports[:j])}]"

@@ -118,6 +118,8 @@ def test_inflow_layers_do_not_depend_on_the_steps() -> None:
     ('[[inflows]]\nside = "left"\nrange = [0.0, 0.03]\nspeed = 1\n[[outflows]]\n'
      'side = "left"\nrange = [0.02, 0.04]\n', "open", "outflows[0].range",
      "overlaps inflows[0]"),
+    ('[[obstacles]]\nx = [0.0, 0.02]\ny = [0.04, 0.06]\n[[inflows]]\nside = "left"\n'
+     'range = [0.05, 0.07]\nspeed = 1\n', "open", "inflows[0].range", "enters obstacles[0]"),
 ])
 def test_bad_segments_name_the_key(ports: str, top: str, key: str, words: str) -> None:
     with pytest.raises(CaseError) as err:
