@@ -105,9 +105,12 @@ def plot(series: dict[str, list[dict[str, Any]]], path: Path) -> None:
              title="efficiency")
     ax_t.set(xlabel="MPI ranks", ylabel="wall ms per step", xscale="log", yscale="log",
              title="time per step")
+    ranks = sorted({r["ranks"] for rows in series.values() for r in rows})
     for ax in (ax_e, ax_t):
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
+        ax.set_xticks(ranks, [str(n) for n in ranks])  # plain rank counts on the log axis
+        ax.minorticks_off()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -135,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         for kind, dirs in (("strong", args.strong), ("weak", args.weak)):
             for d in dirs:
                 rows = efficiency_rows(load_series(d), weak=kind == "weak")
-                name = f"{kind}: {d.name}"
+                # the directory's name unless it only repeats the kind (strong/, weak/)
+                name = kind if d.name == kind else f"{kind}: {d.name}"
                 series[name] = rows
                 md.append(markdown(f"{kind.capitalize()} scaling ({d})", rows, kind == "weak"))
     except ArgError as e:
