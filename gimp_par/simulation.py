@@ -357,6 +357,7 @@ class Simulation:
             "mass": mass,
             "particles": n_tot,
             "removed": removed,
+            "injected": lp.injected,
             "ksp_its": lp.last_stats.iterations if lp.last_stats else 0,
             "ksp_its_max": max(its),
             "ksp_its_mean": float(np.mean(its)),

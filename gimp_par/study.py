@@ -425,8 +425,9 @@ def classify(
     3. non-zero exit without a failed run.json -> ("failed", "bad_input") for exit 2,
        else ("failed", "crash: exit N"); status not "completed" -> ("failed", "incomplete").
     4. energy growth without a source: with E = KE + PE, if max_t E(t) - E(0) >
-       energy_growth * max(|E(0)|, max_t KE) and the mass never rises above its
-       initial value (no inflow) -> ("failed", "energy_growth: ...").
+       energy_growth * max(|E(0)|, max_t KE), the mass never rises above its
+       initial value and no particle was injected (column `injected`: no inflow) ->
+       ("failed", "energy_growth: ...").
     5. mean over t > 0 of the finite mass_spread > mass_spread -> ("stable_clustered", ...).
     6. else ("stable", "").
     """
@@ -447,7 +448,9 @@ def classify(
         e = ke + np.asarray(timeseries["potential_energy"], float)
         mass = np.asarray(timeseries.get("mass", np.full(t.size, np.nan)), float)
         fin = mass[np.isfinite(mass)]
-        inflow = bool(fin.size and fin.max() > fin[0] * (1.0 + 1e-9))
+        injected = np.asarray(timeseries.get("injected", np.zeros(1)), float)
+        inflow = bool(fin.size and fin.max() > fin[0] * (1.0 + 1e-9)) or bool(
+            np.nanmax(injected, initial=0.0) > 0)
         ok = np.isfinite(e)
         if not ok.all():
             return "failed", "non_finite"
