@@ -232,8 +232,39 @@ timeseries_interval = 0.01
 """
 
 
-def test_inflow_and_outflow_on_one_and_two_ranks(comm: MPI.Comm) -> None:
-    """A channel with an inflow and an outflow, on the ranks of the run and on each rank
+TALL = """
+name = "tall"
+[tank]
+width = 0.15
+height = 0.3
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.01
+[particles]
+spacing = 0.005
+[[fluid.blocks]]
+x = [0.0, 0.15]
+y = [0.0, 0.05]
+[[inflows]]
+side = "left"
+range = [0.0, 0.2]
+speed = 0.3
+[[outflows]]
+side = "right"
+range = [0.0, 0.03]
+[parallel]
+load_balance = "cells"
+[time]
+end = 0.2
+cfl = 0.5
+"""
+
+
+@pytest.mark.parametrize("text", [THROUGH, TALL], ids=["channel", "inflow_across_ranks"])
+def test_inflow_and_outflow_on_one_and_two_ranks(comm: MPI.Comm, text: str) -> None:
+    """A channel with an inflow and an outflow, and a tall tank whose inflow spans the
+    rows of both ranks (even split by rows), on the ranks of the run and on each rank
     alone (COMM_SELF): the same particles (by id) at the same places within solver
     tolerance, and the same numbers in and out. On 1 rank both are serial runs."""
     from helpers import Rows
@@ -244,7 +275,7 @@ def test_inflow_and_outflow_on_one_and_two_ranks(comm: MPI.Comm) -> None:
     results = []
     for c in (comm, MPI.COMM_SELF):
         rows = Rows()
-        sim = Simulation(parse_case(THROUGH, "through.toml"), c, rows)
+        sim = Simulation(parse_case(text, "ports.toml"), c, rows)
         sim.run(progress=False)
         p = sim.parts
         gid = np.concatenate(c.allgather(p.gid.copy()))
