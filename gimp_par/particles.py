@@ -116,6 +116,28 @@ class Particles:
         return out
 
 
+def _lattice_box(b: BlockSeed, s: float) -> tuple[int, int, int, int]:
+    """Lattice columns [k0, k1) and rows [m0, m1) of a block's box, up to a wavy top's
+    crest: the range its global ids span."""
+    tol = 1e-9 * s
+    k0 = math.ceil((b.x0 + tol) / s - 0.5)
+    k1 = math.floor((b.x1 - tol) / s - 0.5) + 1
+    m0 = math.ceil((b.y0 + tol) / s - 0.5)
+    m1 = math.floor((b.y1 + b.amplitude - tol) / s - 0.5) + 1
+    return k0, k1, m0, m1
+
+
+def seeded_id_count(blocks: list[BlockSeed], spacing: float) -> int:
+    """The number of global ids seed_blocks reserves: every lattice point of each block's
+    box (a wavy block's ids skip the points above its surface), so later ids (inflows)
+    start here."""
+    total = 0
+    for b in blocks:
+        k0, k1, m0, m1 = _lattice_box(b, spacing)
+        total += max(0, k1 - k0) * max(0, m1 - m0)
+    return total
+
+
 def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: float) -> Particles:
     """Particles on the lattice `((k + 1/2) s, (m + 1/2) s)` inside each block, this rank's cells.
 
@@ -128,10 +150,7 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
     offset = 0
     tol = 1e-9 * s
     for b in blocks:
-        k0 = math.ceil((b.x0 + tol) / s - 0.5)
-        k1 = math.floor((b.x1 - tol) / s - 0.5) + 1
-        m0 = math.ceil((b.y0 + tol) / s - 0.5)
-        m1 = math.floor((b.y1 + b.amplitude - tol) / s - 0.5) + 1
+        k0, k1, m0, m1 = _lattice_box(b, s)
         nk, nm = max(0, k1 - k0), max(0, m1 - m0)
         # lattice columns/rows whose centres lie in this rank's cells
         kk = np.arange(k0, k1)

@@ -34,6 +34,7 @@ from gimp_par.particles import (
     Exchanger,
     Particles,
     seed_blocks,
+    seeded_id_count,
 )
 from gimp_par.pressure import PressureSolver, SolveStats, push_options
 from gimp_par.step import Physics, Stepper, StepResult
@@ -90,14 +91,15 @@ class Simulation:
         sph_radius = case.method.sph_radius * s
         self._wall_flags = tuple(WALL_CODES[w] for w in sides)
         self._ghost_width = ghost_width_for(h, sph_radius)
-        self.boundary = Boundary(case.nx_cells, case.ny_cells, h, self._wall_flags,
-                                 case.ports, s, case.n_particles)
-        self.grid = self._make_grid(None)
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
                       b.omega, b.gradient)
             for b in case.fluid.blocks
         ]
+        # inflow ids continue after every id the seeding reserves (wavy blocks skip some)
+        self.boundary = Boundary(case.nx_cells, case.ny_cells, h, self._wall_flags,
+                                 case.ports, s, seeded_id_count(blocks, s))
+        self.grid = self._make_grid(None)
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
         push_options(case.pressure.petsc_options)
         rho0 = case.fluid.density

@@ -126,3 +126,29 @@ def test_bad_segments_name_the_key(ports: str, top: str, key: str, words: str) -
         parse_case(BASE.format(top=top) + ports, "ports.toml")
     assert err.value.key == key, str(err.value)
     assert words in str(err.value)
+
+
+def test_inflow_ids_follow_every_seeded_id_of_a_wavy_block() -> None:
+    """A wavy block's ids span its box up to the crest (the points above the surface are
+    skipped), so inflow ids must start after that span, not after the particle count."""
+    from mpi4py import MPI
+
+    from gimp_par.particles import seeded_id_count
+    from gimp_par.simulation import Simulation
+
+    wavy = BASE.format(top="open").replace(
+        "y = [0.0, 0.03]\n",
+        "y = [0.0, 0.03]\nsurface_amplitude = 0.01\nsurface_wavelength = 0.2\n")
+    case = parse_case(wavy + '[[inflows]]\nside = "left"\nrange = [0.0, 0.02]\nspeed = 0.5\n',
+                      "wavy.toml")
+    sim = Simulation(case, MPI.COMM_SELF)
+    first = sim.boundary.first_inflow_id
+    assert first > case.n_particles  # the box to the crest holds more lattice points
+    for _ in range(20):
+        sim.advance()
+    gid = sim.parts.gid
+    assert sim.loop.injected > 0 and np.unique(gid).size == gid.size
+    assert gid.size == case.n_particles + sim.loop.injected  # nothing left in 20 steps
+    assert np.sum(gid >= first) == sim.loop.injected  # the seeded ids all lie below
+    assert seeded_id_count([], 0.005) == 0
+    sim.destroy()
