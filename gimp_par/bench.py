@@ -251,11 +251,12 @@ def run_benchmark(
                 "start_j_per_m": energy0,
                 "end_j_per_m": energy1,
                 "growth": (energy1 - energy0) / max(abs(energy0), ke1, 1e-300),
-                "stable": bool(energy1 - energy0 <= BENCH_ENERGY_GROWTH
-                               * max(abs(energy0), ke1, 1e-300)),
+                # an inflow brings energy in: growth says nothing about stability there
+                "stable": None if sim.boundary.inflows else bool(
+                    energy1 - energy0 <= BENCH_ENERGY_GROWTH * max(abs(energy0), ke1, 1e-300)),
                 "note": "a run whose total energy KE + PE grows by more than "
                 f"{BENCH_ENERGY_GROWTH:.0%} of the energy scale is unstable: its times "
-                "are not those of the physical flow",
+                "are not those of the physical flow (not judged with an inflow: null)",
             },
             "rebalances": sim.rebalances,
             "split": [list(sim.grid.ownership[0]), list(sim.grid.ownership[1])],
@@ -314,9 +315,10 @@ def format_table(r: dict[str, Any]) -> str:
     )
     e = r.get("energy")
     if e is not None:
-        lines.append(f"energy growth {e['growth']:+.2%} of the energy scale: "
-                     + ("stable" if e["stable"] else "UNSTABLE, the times above are not "
-                        "those of the physical flow"))
+        verdict = ("not judged (an inflow brings energy in)" if e["stable"] is None
+                   else "stable" if e["stable"] else
+                   "UNSTABLE, the times above are not those of the physical flow")
+        lines.append(f"energy growth {e['growth']:+.2%} of the energy scale: {verdict}")
     if "split" in r:
         lines.append(f"cell split x {r['split'][0]} y {r['split'][1]}")
     return "\n".join(lines)
