@@ -4,7 +4,7 @@ Each side of the tank is a row of faces, one per cell along it. A face either
 prescribes the normal velocity (a wall: 0; an inflow segment: the inflow speed) or is
 open (pressure 0 on the boundary; particles whose centre crosses it leave the run). The
 kernels read two arrays indexed `[side, k]`, side 0 left, 1 right, 2 bottom, 3 top (the
-order of `grid.WALL_SIDES`), k the cell index along the side (j on left/right, i on
+order of `case.SIDES`), k the cell index along the side (j on left/right, i on
 bottom/top):
 
 - `kind` (int64): 1 = the face prescribes its normal velocity, 0 = open;
@@ -29,11 +29,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gimp_par.case import Port
+from gimp_par.case import SIDES, Port
 
-SIDES = ("left", "right", "bottom", "top")
 # inward normal of each side, as a sign along its axis (x for left/right, y for bottom/top)
 INWARD = (1.0, -1.0, 1.0, -1.0)
+
+
+def is_closed(kind: np.ndarray, nxc: int, nyc: int) -> bool:
+    """No boundary face is open (`kind` [side, k], 1 = prescribed velocity): the
+    pressure is then fixed only up to a constant."""
+    return bool(np.all(kind[:2, :nyc] == 1) and np.all(kind[2:, :nxc] == 1))
 
 
 @dataclass(frozen=True)
@@ -86,8 +91,7 @@ class Boundary:
     @property
     def closed(self) -> bool:
         """No face is open: the pressure is fixed only up to a constant."""
-        return bool(np.all(self.kind[:2, : self.nyc] == 1)
-                    and np.all(self.kind[2:, : self.nxc] == 1))
+        return is_closed(self.kind, self.nxc, self.nyc)
 
     @property
     def max_inflow_speed(self) -> float:

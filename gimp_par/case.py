@@ -535,7 +535,8 @@ class Table:
 
 
 WALL_TYPES = ("free-slip", "no-slip", "open")
-WALL_SIDES_ = ("left", "right", "bottom", "top")
+# the tank's sides, in the order of the boundary-face arrays (gimp_par/boundary.py)
+SIDES = ("left", "right", "bottom", "top")
 NAME_PATTERN = r"[A-Za-z0-9_.-]+"
 IDENT_PATTERN = r"[A-Za-z0-9_]+"
 PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"))
@@ -558,6 +559,11 @@ def _wall(side: str, default: str) -> Key:
     return Key(side, STR, default, f"Boundary condition of the {side} side.",
                check=one_of(*WALL_TYPES))
 
+
+# the range key of inflow and outflow segments
+_SEGMENT_RANGE = Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on the left and "
+                     "right sides, x on the bottom and top.", "m", INCREASING,
+                     note="inside the side, multiples of grid.cell_size")
 
 SCHEMA: tuple[Table, ...] = (
     Table("", "Keys outside any table.", (
@@ -642,10 +648,8 @@ SCHEMA: tuple[Table, ...] = (
           "on one side must not overlap; the tank needs an open side or an outflow for the "
           "fluid to leave or rise into.", (
         Key("side", STR, REQUIRED, "The side the fluid enters through.",
-            check=one_of(*WALL_SIDES_)),
-        Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on the left and right "
-            "sides, x on the bottom and top.", "m", INCREASING,
-            note="inside the side, multiples of grid.cell_size"),
+            check=one_of(*SIDES)),
+        _SEGMENT_RANGE,
         Key("speed", FLOAT, REQUIRED, "Inflow speed into the tank, normal to the side.",
             "m/s", interval(0.0, 1000.0, lo_open=True)),
         Key("start", FLOAT, 0.0, "Time the inflow starts.", "s", interval(0.0)),
@@ -657,10 +661,8 @@ SCHEMA: tuple[Table, ...] = (
           "crosses it leave the run. It must lie on cell faces of a wall side and must not "
           "overlap another segment.", (
         Key("side", STR, REQUIRED, "The side the fluid leaves through.",
-            check=one_of(*WALL_SIDES_)),
-        Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on the left and right "
-            "sides, x on the bottom and top.", "m", INCREASING,
-            note="inside the side, multiples of grid.cell_size"),
+            check=one_of(*SIDES)),
+        _SEGMENT_RANGE,
     ), array=True),
     Table("physics", "Body force.", (
         Key("gravity", PAIR, (0.0, -9.8), "Gravity `[gx, gy]`.", "m/s^2",
@@ -984,7 +986,7 @@ def _build(values: dict[str, Any], source: str, text: str,
         obstacles.append(ob)
 
 
-    walls_by_side = {side: str(v[f"tank.walls.{side}"]) for side in WALL_SIDES_}
+    walls_by_side = {side: str(v[f"tank.walls.{side}"]) for side in SIDES}
     side_length = {"left": height, "right": height, "bottom": width, "top": width}
     ports: list[Port] = []
     for table in ("inflows", "outflows"):

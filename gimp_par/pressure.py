@@ -22,6 +22,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from gimp_par import balance
+from gimp_par.boundary import is_closed
 from gimp_par.case import PETSC_DEFAULTS, PETSC_PREFIX
 from gimp_par.errors import SimulationError
 from gimp_par.grid import Box, Grid
@@ -130,8 +131,7 @@ class PressureSolver:
         rows, cols = self._coo_pattern()
         self.A.setPreallocationCOO(rows, cols)
         self.values = np.zeros(cols.size)
-        closed = bool(np.all(grid.bkind[:2, : grid.nyc] == 1)
-                      and np.all(grid.bkind[2:, : grid.nxc] == 1))
+        closed = is_closed(grid.bkind, grid.nxc, grid.nyc)
         self.nullspace = None
         if closed:
             self.nullspace = PETSc.NullSpace().create(constant=True, comm=self.A.getComm())

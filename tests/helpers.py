@@ -11,6 +11,36 @@ from gimp_par.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# a channel with an inflow on the left and an outflow on the right, 0.25 s
+# (tests/test_scenes.py, tests/test_restart.py)
+THROUGH = """
+name = "through"
+[tank]
+width = 0.3
+height = 0.15
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.01
+[particles]
+spacing = 0.005
+[[fluid.blocks]]
+x = [0.0, 0.3]
+y = [0.0, 0.04]
+[[inflows]]
+side = "left"
+range = [0.0, 0.02]
+speed = 0.4
+[[outflows]]
+side = "right"
+range = [0.0, 0.02]
+[time]
+end = 0.25
+cfl = 0.5
+[output]
+timeseries_interval = 0.01
+"""
+
 
 class Rows:
     """A stand-in for RunOutput that keeps the time-series rows in memory."""

@@ -20,6 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from helpers import THROUGH
 
 from gimp_par.output import read_snapshot
 
@@ -175,44 +176,14 @@ def test_a_fault_on_rank_1_ends_the_job_with_its_message(tmp_path: Path) -> None
     assert info["status"] == "aborted" and info["message"].startswith("rank 1:"), info
 
 
-THROUGH = """
-name = "through"
-[tank]
-width = 0.3
-height = 0.15
-[tank.walls]
-top = "open"
-[grid]
-cell_size = 0.01
-[particles]
-spacing = 0.005
-[[fluid.blocks]]
-x = [0.0, 0.3]
-y = [0.0, 0.04]
-[[inflows]]
-side = "left"
-range = [0.0, 0.02]
-speed = 0.4
-[[outflows]]
-side = "right"
-range = [0.0, 0.02]
-[time]
-end = 0.3
-cfl = 0.5
-[output]
-interval = 0.1
-timeseries_interval = 0.01
-checkpoint_interval = 0.1
-"""
-
-
 def test_restart_with_inflow_and_outflow_is_bit_identical(tmp_path: Path) -> None:
     """Inflow layers follow from the simulated time: a restart from the first checkpoint
     adds the same particles (ids included) and removes the same ones."""
     case = tmp_path / "through.toml"
     case.write_text(THROUGH)
     ref, out = tmp_path / "ref", tmp_path / "run"
-    res = run([str(case), "--out", str(ref), "--quiet"])
+    res = run([str(case), "--out", str(ref), "--quiet", "--set", "time.end=0.3",
+               "--set", "output.interval=0.1", "--set", "output.checkpoint_interval=0.1"])
     assert res.returncode == 0, res.stderr
     shutil.copytree(ref, out)
     first = sorted((out / "checkpoints").glob("ckpt_*.h5"))[0]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import ROOT, run_case
+from helpers import ROOT, THROUGH, run_case
 from mpi4py import MPI
 
 from gimp_par import checks
@@ -201,35 +201,6 @@ def test_ritter_outflow_rate(comm: MPI.Comm) -> None:
     assert err <= tol
     assert rows[-1]["removed"] > 0 and rows[-1]["mass"] < rows[0]["mass"]
     sim.destroy()
-
-
-THROUGH = """
-name = "through"
-[tank]
-width = 0.3
-height = 0.15
-[tank.walls]
-top = "open"
-[grid]
-cell_size = 0.01
-[particles]
-spacing = 0.005
-[[fluid.blocks]]
-x = [0.0, 0.3]
-y = [0.0, 0.04]
-[[inflows]]
-side = "left"
-range = [0.0, 0.02]
-speed = 0.4
-[[outflows]]
-side = "right"
-range = [0.0, 0.02]
-[time]
-end = 0.25
-cfl = 0.5
-[output]
-timeseries_interval = 0.01
-"""
 
 
 TALL = """

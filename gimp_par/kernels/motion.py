@@ -134,6 +134,11 @@ def advance_particles(
         xa = x[a] + dt * u[a]
         ya = y[a] + dt * v[a]
         k = True
+        if (half_width <= xa <= lx - half_width) and (half_width <= ya <= ly - half_width):
+            x[a] = xa  # clear of every side: no face to look up
+            y[a] = ya
+            keep[a] = True
+            continue
         walls = side_faces(xa, ya, bkind, lx, ly, h)
         if xa < half_width:
             if walls[0] == 1:

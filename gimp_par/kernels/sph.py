@@ -277,6 +277,11 @@ def sph_pressure_gradient(x, y, p, vol, n_own, n_all, radius, cell, x0, y0, ncx,
                                   rho0, gx, gy)
         if rmin < dmin:
             dmin = rmin
+        if (x[a] >= radius and lx - x[a] >= radius and y[a] >= radius
+                and ly - y[a] >= radius):
+            out_gx[a] = sx  # no side within the radius: no images
+            out_gy[a] = sy
+            continue
         walls = side_faces(x[a], y[a], bkind, lx, ly, h)
         # images: per axis 0 = none, 1 = low wall (x=0 / y=0), 2 = high wall (lx / ly);
         # every combination of reachable walls, one reflection per axis at most
