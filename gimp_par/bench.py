@@ -129,6 +129,8 @@ def _advance(sim: Any, steps: int, its: list[int]) -> int:
         if lp.t >= end * (1 - 1e-12):
             break
         res = sim.advance()
+        if sim.timeseries_due(lp.t):  # the row is not written, but its cost is paid
+            sim.advance_timeseries_clock()
         its.append(int(res.solve.iterations))
         taken += 1
     return taken

@@ -448,7 +448,6 @@ class Simulation:
         t_start = time.perf_counter()
         next_progress = t_start + c.output.progress_interval if progress else math.inf
         self._last_dt = 0.0
-        ts_dt = c.output.timeseries_interval
         snap_dt = c.output.interval
         ck_dt, ck_wall = c.output.checkpoint_interval, c.output.checkpoint_wall_interval
         if ck_wall > 0:
@@ -457,14 +456,14 @@ class Simulation:
             # t = 0: the initial state (P2G only, no pressure yet)
             lp.next_checkpoint = ck_dt if ck_dt > 0 else math.inf
             self.stepper.transfer_to_grid()
-            self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
+            self._record(out, time.perf_counter() - t_start, snap_dt)
         last_progress_step, last_progress_wall = lp.step, t_start
         while lp.t < c.time.end * (1 - 1e-12):
             if max_steps is not None and lp.step >= max_steps:
                 break
             res = self.advance()
             dt = self._last_dt
-            self._record(out, time.perf_counter() - t_start, ts_dt, snap_dt)
+            self._record(out, time.perf_counter() - t_start, snap_dt)
             self._maybe_checkpoint(ck_dt, ck_wall)
             now = time.perf_counter()
             if now >= next_progress:
@@ -543,7 +542,8 @@ class Simulation:
         if lp.step % ALIGN_STEPS == 0:
             self.solver.fresh_setup_next = True
         self.boundary.set_step(lp.t, dt)
-        res = self.stepper.step(dt)
+        # the smallest particle distance is computed only for a time-series row
+        res = self.stepper.step(dt, want_min_distance=self.timeseries_due(lp.t + dt))
         if self.boundary.inflows:
             t0 = time.perf_counter()
             self.inject(lp.t, lp.t + dt)
@@ -565,14 +565,25 @@ class Simulation:
             self.stepper.timers.add("sort", t0)
         return res
 
-    def _record(self, out: object | None, wall: float, ts_dt: float, snap_dt: float) -> None:
+    def timeseries_due(self, t: float) -> bool:
+        """Whether a time-series row is due at simulated time t (s)."""
+        eps = 1e-9 * max(self.case.time.end, 1.0)
+        return t >= self.loop.next_timeseries - eps or t >= self.case.time.end * (1 - 1e-12)
+
+    def advance_timeseries_clock(self) -> None:
+        """The next time-series row's time: past the present time (after a row)."""
+        lp, eps = self.loop, 1e-9 * max(self.case.time.end, 1.0)
+        while lp.next_timeseries <= lp.t + eps:
+            lp.next_timeseries += self.case.output.timeseries_interval
+
+    def _record(self, out: object | None, wall: float, snap_dt: float) -> None:
         """Run the simulated-time handlers that are due (collective)."""
         lp = self.loop
         eps = 1e-9 * max(self.case.time.end, 1.0)
         at_end = lp.t >= self.case.time.end * (1 - 1e-12)
         timers = self.stepper.timers
         t0 = time.perf_counter()
-        if lp.t >= lp.next_timeseries - eps or at_end:
+        if self.timeseries_due(lp.t):
             g = self.grid
             state = g.local_view(g.state_local, N_STATE_FIELDS)
             oc = g.owned_cells
@@ -585,8 +596,7 @@ class Simulation:
             self._check_energy(row)
             if out is not None:
                 self._guarded("time series", lambda: out.append_timeseries(row))
-            while lp.next_timeseries <= lp.t + eps:
-                lp.next_timeseries += ts_dt
+            self.advance_timeseries_clock()
             t0 = timers.add("diagnostics", t0)
         if out is not None and snap_dt > 0 and (lp.t >= lp.next_snapshot - eps or at_end):
             parts, grid = self.snapshot_data()

@@ -111,12 +111,6 @@ class Stepper:
         self.noslip = np.asarray(physics.noslip, np.int64)
         self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
         self.clip_negative = True
-        # the grid-based SPH velocity needs S(v* - v^{n+1}): one more G2P of this array
-        self._inc = (
-            np.zeros((*g.ghost_nodes.shape, N_STATE_FIELDS))
-            if physics.sph_velocity_base == "grid"
-            else None
-        )
         self.light_ref = light_phase_reference(g, physics.gravity)
         # state of the previous step starts at rest
         g.local_view(g.state_local, N_STATE_FIELDS)[...] = 0.0
@@ -168,8 +162,9 @@ class Stepper:
             local_min = float(p.p.min()) if p.n else math.inf
             p.p[:] -= comm.allreduce(local_min, op=MPI.MIN)
 
-    def step(self, dt: float) -> StepResult:
-        """Advance by dt (s). Collective."""
+    def step(self, dt: float, want_min_distance: bool = True) -> StepResult:
+        """Advance by dt (s). Collective. The smallest particle distance (a diagnostic of
+        the time series) costs a scalar pass over the neighbours: only if wanted."""
         g, p, ph, T = self.grid, self.parts, self.phys, self.timers
         t0 = time.perf_counter()
         acc, bad = self.transfer_to_grid()
@@ -197,7 +192,18 @@ class Stepper:
         n = p.n
         gi0, gj0 = g.origin
         u_mpm, v_mpm = self.work("u_mpm", n), self.work("v_mpm", n)
-        bad += self.grid_to_particles(state, ph.alpha, u_mpm, v_mpm)
+        grid_base = ph.has_sph and ph.sph_velocity_base == "grid"
+        if grid_base:
+            # method.sph_velocity_base = "grid": v_SPH starts from the grid's velocity
+            # before its pressure push, v_MPM + S(v* - v^{n+1}) (PIC weights; gravity is
+            # in v*), interpolated in the same pass as v_MPM
+            du, dv = self.work("du", n), self.work("dv", n)
+            bad += gimp.g2p_with_increment(
+                p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, state,
+                ph.alpha, u_mpm, v_mpm, self.solver.faces, poisson.FA_USTAR,
+                poisson.FA_VSTAR, du, dv)
+        else:
+            bad += self.grid_to_particles(state, ph.alpha, u_mpm, v_mpm)
         t0 = T.add("g2p", t0)
 
         min_dist = math.inf
@@ -234,12 +240,17 @@ class Stepper:
                 self.cell_start,
                 order,
             )
+            xs, ys = self.work("xs", n_all), self.work("ys", n_all)
+            ps, vs = self.work("ps", n_all), self.work("vs", n_all)
+            sph.gather_by_bin(order, n_all, allp["x"], allp["y"], allp["p"], allp["vol"],
+                              xs, ys, ps, vs)
             lx, ly = g.length
             min_dist = sph.sph_pressure_gradient(
-                allp["x"],
-                allp["y"],
-                allp["p"],
-                allp["vol"],
+                xs,
+                ys,
+                ps,
+                vs,
+                order,
                 n,
                 n_all,
                 ph.sph_radius,
@@ -249,7 +260,6 @@ class Stepper:
                 self.nbins[0],
                 self.nbins[1],
                 self.cell_start,
-                order,
                 g.bkind,
                 lx,
                 ly,
@@ -257,6 +267,7 @@ class Stepper:
                 ph.rho0,
                 ph.gravity[0],
                 ph.gravity[1],
+                want_min_distance,
                 gxa,
                 gya,
             )
@@ -269,21 +280,9 @@ class Stepper:
 
         lx, ly = g.length
         gx_eff, gy_eff = ph.gravity
-        if ph.has_sph and self._inc is not None:
-            # method.sph_velocity_base = "grid": v_SPH starts from the grid's velocity before
-            # its pressure push, v_MPM + S(v* - v^{n+1}) (PIC weights; gravity is in v*)
-            inc = self._inc
-            faces = self.solver.faces
-            inc[..., gimp.S_UOLD] = 0.0
-            inc[..., gimp.S_VOLD] = 0.0
-            inc[..., gimp.S_UNEW] = faces[..., poisson.FA_USTAR] - state[..., gimp.S_UNEW]
-            inc[..., gimp.S_VNEW] = faces[..., poisson.FA_VSTAR] - state[..., gimp.S_VNEW]
-            inc[..., gimp.S_UW] = state[..., gimp.S_UW]
-            inc[..., gimp.S_VW] = state[..., gimp.S_VW]
-            du, dv = self.work("du", n), self.work("dv", n)
-            bad += self.grid_to_particles(inc, 0.0, du, dv)
-            p.u[:] = u_mpm + du
-            p.v[:] = v_mpm + dv
+        if grid_base:
+            np.add(u_mpm, du, out=p.u)
+            np.add(v_mpm, dv, out=p.v)
             gx_eff = gy_eff = 0.0
         blend_velocities(
             p.u,

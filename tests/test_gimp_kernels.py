@@ -316,6 +316,49 @@ def test_g2p_no_included_weight_keeps_velocity_and_aliasing():
     np.testing.assert_allclose(v, 8.0, atol=1e-13)
 
 
+def test_g2p_with_increment_is_g2p_plus_pic_of_the_increment():
+    """The fused pass gives g2p's velocities bit for bit, and du/dv equal to a PIC g2p
+    (alpha = 0) of star - new with the same flags; 0 where no weight is included."""
+    rng = np.random.default_rng(8)
+    l, alpha, n = H / 4, 0.9, 300
+    x, y = _random_particles(rng, n, l)
+    up, vp = rng.standard_normal(n), rng.standard_normal(n)
+    st = _zeros_state()
+    shp = st.shape[:2]
+    for f in (gk.S_UOLD, gk.S_UNEW, gk.S_VOLD, gk.S_VNEW):
+        st[..., f] = rng.standard_normal(shp)
+    st[..., gk.S_UW] = (rng.uniform(size=shp) < 0.5) * _valid_mask("u", -GW, -GW, shp)
+    st[..., gk.S_VW] = (rng.uniform(size=shp) < 0.5) * _valid_mask("v", -GW, -GW, shp)
+    star = rng.standard_normal((*shp, 3))
+    ou, ov, du, dv = (np.full(n, np.nan) for _ in range(4))
+    assert gk.g2p_with_increment(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha,
+                                 ou, ov, star, 2, 0, du, dv) == 0
+    ru, rv = np.empty(n), np.empty(n)
+    assert gk.g2p(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha, ru, rv) == 0
+    np.testing.assert_array_equal(ou, ru)
+    np.testing.assert_array_equal(ov, rv)
+    inc = st.copy()
+    inc[..., gk.S_UNEW] = star[..., 2] - st[..., gk.S_UNEW]
+    inc[..., gk.S_VNEW] = star[..., 0] - st[..., gk.S_VNEW]
+    assert gk.g2p(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, inc, 0.0, ru, rv) == 0
+    none_u = ru == up  # no included weight: g2p keeps the velocity, the increment is 0
+    none_v = rv == vp
+    assert none_u.sum() < n // 5 and none_v.sum() < n // 5
+    np.testing.assert_allclose(du[~none_u], ru[~none_u], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(dv[~none_v], rv[~none_v], rtol=0, atol=1e-13)
+    assert np.all(du[none_u] == 0.0) and np.all(dv[none_v] == 0.0)
+
+
+@pytest.mark.parametrize("r", [0.5, 0.25, 0.125, 0.37])
+def test_branchless_weight_equals_piecewise_form(r):
+    """The branch-free uGIMP weight (a difference of the hat's integral) is s_1d."""
+    z = np.linspace(-1.7, 1.7, 4001)
+    got = np.array([gk._s_unit(v, r) for v in z])
+    ref = np.array([gk.s_1d(v, 1.0, r) for v in z])
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-15)
+    assert np.all(got[np.abs(z) >= 1.0 + r] == 0.0)
+
+
 def test_g2p_out_of_array_counted():
     l = H / 2
     gi0, gj0, gnx, gny = 4, 3, 5, 4

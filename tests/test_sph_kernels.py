@@ -36,11 +36,14 @@ def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, 
     cs = np.zeros(ncx * ncy + 1, np.int64)
     co = np.zeros(n, np.int64)
     sph.build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cs, co)
+    xs, ys, ps, vs = (np.full(n, np.nan) for _ in range(4))
+    sph.gather_by_bin(co, n, x, y, p, vol, xs, ys, ps, vs)
     ox = np.full(n, np.nan)
     oy = np.full(n, np.nan)
     dmin = sph.sph_pressure_gradient(
-        x, y, p, vol, n_own, n, radius, cell, x0, y0, ncx, ncy, cs, co,
-        boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], ox, oy)
+        xs, ys, ps, vs, co, n_own, n, radius, cell, x0, y0, ncx, ncy, cs,
+        boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], True,
+        ox, oy)
     return ox, oy, dmin
 
 

@@ -55,10 +55,11 @@ N_STATE = 8
 __all__ = [
     "F_MU", "F_PU", "F_MV", "F_PV", "F_MC", "N_ACC",
     "S_UOLD", "S_UNEW", "S_UW", "S_VOLD", "S_VNEW", "S_VW", "S_P", "S_MC", "N_STATE",
-    "sstar_1d", "s_1d", "p2g", "g2p", "cell_index", "sort_key",
+    "sstar_1d", "s_1d", "p2g", "g2p", "g2p_with_increment", "cell_index", "sort_key",
 ]
 
-_jit = numba.njit(cache=True, fastmath=False)
+# error_model="numpy": no ZeroDivisionError branch in the loops (the divisors are h, l)
+_jit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
 
 # ----------------------------------------------------------------------------------
@@ -92,17 +93,21 @@ def s_1d(xi, h, l):
 
 
 @_jit
+def _hat_integral(t):
+    """Integral of the hat max(0, 1 - |s|) over s < t, without branches (min/max)."""
+    c = min(max(t, -1.0), 1.0)
+    return 0.5 + c - 0.5 * c * abs(c)
+
+
+@_jit
 def _s_unit(z, r):
-    """uGIMP weight in units of h: z = xi/h, r = l/h."""
-    a = abs(z)
-    if a < r:
-        return 1.0 - (z * z + r * r) / (2.0 * r)
-    if a < 1.0 - r:
-        return 1.0 - a
-    if a < 1.0 + r:
-        d = 1.0 + r - a
-        return d * d / (4.0 * r)
-    return 0.0
+    """uGIMP weight in units of h: z = xi/h, r = l/h (0 < r <= 1/2).
+
+    The mean of the hat over the particle's segment [z - r, z + r], as a difference of
+    the hat's integral: no branch on where the segment lies, which a disordered flow
+    would mispredict (the branchy form s_1d is the reference in the tests).
+    """
+    return (_hat_integral(z + r) - _hat_integral(z - r)) / (2.0 * r)
 
 
 @_jit
@@ -226,12 +231,15 @@ def p2g(x, y, u, v, mass, n, h, l, gi0, gj0, nxc, nyc, acc):
 # G2P
 # ----------------------------------------------------------------------------------
 @_jit
-def _gather3x3(state, fold, fnew, fw, i0, j0, sx, sy, imax, jmax, gi0, gj0, gnx, gny):
+def _gather3x3(state, fold, fnew, fw, star, fstar, i0, j0, sx, sy, imax, jmax, gi0, gj0,
+               gnx, gny):
     """Sums over the 3 x 3 points around (i0, j0) (offsets -1..1) of the included
-    weights: returns (sum w, sum w*new, sum w*(new-old), bad), w = sx*sy*flag."""
+    weights: returns (sum w, sum w*new, sum w*(new-old), sum w*(star-new), bad),
+    w = sx*sy*flag; star[..., fstar] is read only if fstar >= 0 (else the 4th sum is 0)."""
     sw = 0.0
     sn = 0.0
     sd = 0.0
+    si = 0.0
     bad = 0
     ilc = i0 - gi0
     jlc = j0 - gj0
@@ -247,7 +255,9 @@ def _gather3x3(state, fold, fnew, fw, i0, j0, sx, sy, imax, jmax, gi0, gj0, gnx,
                 sw += w
                 sn += w * new
                 sd += w * (new - state[jl, il, fold])
-        return sw, sn, sd, 0
+                if fstar >= 0:
+                    si += w * (star[jl, il, fstar] - new)
+        return sw, sn, sd, si, 0
     for b in range(3):
         j = j0 - 1 + b
         wy = sy[b]
@@ -268,19 +278,16 @@ def _gather3x3(state, fold, fnew, fw, i0, j0, sx, sy, imax, jmax, gi0, gj0, gnx,
             sw += w
             sn += w * new
             sd += w * (new - state[jl, il, fold])
-    return sw, sn, sd, bad
+            if fstar >= 0:
+                si += w * (star[jl, il, fstar] - new)
+    return sw, sn, sd, si, bad
 
 
 @_jit
-def g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v):
-    """Grid to particle with the renormalised uGIMP weights (METHOD.md eq. 4).
-
-    state: local ghosted array (gny, gnx, 8), ghosts filled. Uses S_UOLD/S_UNEW with
-    inclusion flag S_UW for u and S_VOLD/S_VNEW/S_VW for v. Writes
-    out = alpha * v_FLIP + (1 - alpha) * v_PIC, or the old particle velocity where the
-    included weight sum is 0. out_u/out_v may alias u/v. Returns the number of nonzero
-    weight reads at valid locations outside the local array (0 = fine).
-    """
+def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
+         star, fustar, fvstar, out_du, out_dv):
+    """g2p, and with fustar >= 0 also the PIC interpolation of star - new (see
+    g2p_with_increment) in the same pass."""
     gny = state.shape[0]
     gnx = state.shape[1]
     inv_h = 1.0 / h
@@ -297,22 +304,55 @@ def g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v):
         ja, sya = _s_triple(qy, 0.0, r)
         jb, syb = _s_triple(qy, 0.5, r)
         # u faces: x off 0, y off 1/2
-        sw, sn, sd, nb = _gather3x3(state, S_UOLD, S_UNEW, S_UW, ia, jb, sxa, syb,
-                                    nxc, nyc - 1, gi0, gj0, gnx, gny)
+        sw, sn, sd, si, nb = _gather3x3(state, S_UOLD, S_UNEW, S_UW, star, fustar, ia, jb,
+                                        sxa, syb, nxc, nyc - 1, gi0, gj0, gnx, gny)
         bad += nb
         if sw > 0.0:
             out_u[p] = alpha * (up + sd / sw) + beta * (sn / sw)
+            if fustar >= 0:
+                out_du[p] = si / sw
         else:
             out_u[p] = up
+            if fustar >= 0:
+                out_du[p] = 0.0
         # v faces: x off 1/2, y off 0
-        sw, sn, sd, nb = _gather3x3(state, S_VOLD, S_VNEW, S_VW, ib, ja, sxb, sya,
-                                    nxc - 1, nyc, gi0, gj0, gnx, gny)
+        sw, sn, sd, si, nb = _gather3x3(state, S_VOLD, S_VNEW, S_VW, star, fvstar, ib, ja,
+                                        sxb, sya, nxc - 1, nyc, gi0, gj0, gnx, gny)
         bad += nb
         if sw > 0.0:
             out_v[p] = alpha * (vp + sd / sw) + beta * (sn / sw)
+            if fvstar >= 0:
+                out_dv[p] = si / sw
         else:
             out_v[p] = vp
+            if fvstar >= 0:
+                out_dv[p] = 0.0
     return bad
+
+
+@_jit
+def g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v):
+    """Grid to particle with the renormalised uGIMP weights (METHOD.md eq. 4).
+
+    state: local ghosted array (gny, gnx, 8), ghosts filled. Uses S_UOLD/S_UNEW with
+    inclusion flag S_UW for u and S_VOLD/S_VNEW/S_VW for v. Writes
+    out = alpha * v_FLIP + (1 - alpha) * v_PIC, or the old particle velocity where the
+    included weight sum is 0. out_u/out_v may alias u/v. Returns the number of nonzero
+    weight reads at valid locations outside the local array (0 = fine).
+    """
+    return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
+                state, -1, -1, out_u, out_v)
+
+
+@_jit
+def g2p_with_increment(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u,
+                       out_v, star, fustar, fvstar, out_du, out_dv):
+    """g2p, and in the same pass the PIC interpolation (same weights and flags) of the
+    face increment star[..., fustar] - state[..., S_UNEW] into out_du (and fvstar / S_VNEW
+    into out_dv); 0 where the included weight sum is 0. star: local ghosted array of
+    the same (gny, gnx) layout (the pressure solve's faces: v* - v^{n+1}, m/s)."""
+    return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
+                star, fustar, fvstar, out_du, out_dv)
 
 
 # ----------------------------------------------------------------------------------

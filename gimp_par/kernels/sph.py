@@ -202,114 +202,199 @@ def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
 
 
 # ------------------------------------------------------- SPH pressure gradient
-@numba.njit(cache=True)
-def _image_sum(a, mx, cx, my, cy, real, x, y, p, vol, r2max, hs, cell, x0, y0,
-               ncx, ncy, cell_start, cell_order, rho0, gx, gy):
-    """Sum over the images b' = (mx*x_b + cx, my*y_b + cy) of all particles b within
-    the radius of particle a (one mirror, or the identity when ``real``).
+# The gradient's inner loops run over one row of bins at a time, contiguous in the
+# bin-sorted copies (gather_by_bin), without branches: the quintic's pieces are clipped
+# with max(., 0), so pairs beyond the radius add exactly 0, and a pair at distance 0
+# (the particle itself) adds f * 0 = 0. LLVM then vectorises them (AVX2 here); that needs
+# error_model="numpy" (no ZeroDivisionError branch) and reassociation of the two sums.
+# Measured on 409,600 particles: 2.2x faster on a lattice, 2.5-3x on a lattice jittered by
+# 0.3 spacing, where the branchy loop mispredicts (docs/performance.md).
+_VECTOR = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz", "arcp"})
 
-    The map is an involution, so |x_a - x_b'| = |x_a' - x_b| with x_a' the image of a:
-    the cell list is searched around x_a'. Returns (sum_x, sum_y, min_r) with sums in
-    Pa/m and min_r (m) the smallest distance found (only meaningful when ``real``).
-    """
-    xa = x[a]
-    ya = y[a]
-    pa = p[a]
-    qx = mx * xa + cx
-    qy = my * ya + cy
-    ix = _bin_index(qx, x0, cell, ncx)
-    iy = _bin_index(qy, y0, cell, ncy)
+
+@numba.njit(cache=True)
+def gather_by_bin(order, n, x, y, p, vol, xs, ys, ps, vs):
+    """xs[k] = x[order[k]] (and y, p, vol) for k < n: copies in cell-list order."""
+    for k in range(n):
+        o = order[k]
+        xs[k] = x[o]
+        ys[k] = y[o]
+        ps[k] = p[o]
+        vs[k] = vol[o]
+
+
+@numba.njit(**_VECTOR)
+def _row_real(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor):
+    """sum_b (p_a + p_b) D(q_b) V_b (x_a - x_b) / r_b over b in [lo, hi) of the sorted
+    copies, D the quintic's dW/dr without its constant sigma/hs (q = r/hs)."""
     sx = 0.0
     sy = 0.0
-    rmin = np.inf
+    for m in range(lo, hi):
+        dx = xa - xs[m]
+        dy = ya - ys[m]
+        rr = max(dx * dx + dy * dy, r2floor)
+        inv_r = 1.0 / math.sqrt(rr)
+        q = rr * inv_r * inv_hs
+        t3 = max(3.0 - q, 0.0)
+        t2 = max(2.0 - q, 0.0)
+        t1 = max(1.0 - q, 0.0)
+        t3 *= t3
+        t2 *= t2
+        t1 *= t1
+        d = -5.0 * t3 * t3 + 30.0 * t2 * t2 - 75.0 * t1 * t1
+        f = (pa + ps[m]) * d * vs[m] * inv_r
+        sx += f * dx
+        sy += f * dy
+    return sx, sy
+
+
+@numba.njit(**_VECTOR)
+def _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, mx, cx, my, cy,
+               rho0, gx, gy):
+    """As _row_real over the images b' = (mx x_b + cx, my y_b + cy), whose pressure is
+    p_b + rho0 g.(x_b' - x_b) (hydrostatic mirror)."""
+    sx = 0.0
+    sy = 0.0
+    for m in range(lo, hi):
+        xb = mx * xs[m] + cx
+        yb = my * ys[m] + cy
+        dx = xa - xb
+        dy = ya - yb
+        rr = max(dx * dx + dy * dy, r2floor)
+        inv_r = 1.0 / math.sqrt(rr)
+        q = rr * inv_r * inv_hs
+        t3 = max(3.0 - q, 0.0)
+        t2 = max(2.0 - q, 0.0)
+        t1 = max(1.0 - q, 0.0)
+        t3 *= t3
+        t2 *= t2
+        t1 *= t1
+        d = -5.0 * t3 * t3 + 30.0 * t2 * t2 - 75.0 * t1 * t1
+        pb = ps[m] + rho0 * (gx * (xb - xs[m]) + gy * (yb - ys[m]))
+        f = (pa + pb) * d * vs[m] * inv_r
+        sx += f * dx
+        sy += f * dy
+    return sx, sy
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _row_min(xa, ya, lo, hi, xs, ys, skip):
+    """Smallest squared distance (m^2) from (xa, ya) to the sorted copies [lo, hi) but
+    index `skip` (the particle itself); min() without a branch on the distances."""
+    best = np.inf
+    for m in range(lo, min(hi, skip)):
+        dx = xa - xs[m]
+        dy = ya - ys[m]
+        best = min(best, dx * dx + dy * dy)
+    for m in range(max(lo, skip + 1), hi):
+        dx = xa - xs[m]
+        dy = ya - ys[m]
+        best = min(best, dx * dx + dy * dy)
+    return best
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _bins_sum(qx, qy, xa, ya, pa, image, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
+              r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy):
+    """The row sums over the 3 x 3 bins around the point (qx, qy) (m)."""
+    ix = _bin_index(qx, x0, cell, ncx)
+    iy = _bin_index(qy, y0, cell, ncy)
+    jx0 = max(ix - 1, 0)
+    jx1 = min(ix + 1, ncx - 1)
+    sx = 0.0
+    sy = 0.0
     for jy in range(max(iy - 1, 0), min(iy + 2, ncy)):
-        for jx in range(max(ix - 1, 0), min(ix + 2, ncx)):
-            k = jy * ncx + jx
-            for m in range(cell_start[k], cell_start[k + 1]):
-                b = cell_order[m]
-                if real and b == a:
-                    continue
-                xb = mx * x[b] + cx
-                yb = my * y[b] + cy
-                dx = xa - xb
-                dy = ya - yb
-                rr = dx * dx + dy * dy
-                if rr >= r2max:
-                    continue
-                r = math.sqrt(rr)
-                if r < rmin:
-                    rmin = r
-                if r == 0.0:
-                    continue
-                pb = p[b] + rho0 * (gx * (xb - x[b]) + gy * (yb - y[b]))
-                f = (pa + pb) * quintic_dwdr(r, hs) * vol[b] / r
-                sx += f * dx
-                sy += f * dy
-    return sx, sy, rmin
+        lo = cell_start[jy * ncx + jx0]
+        hi = cell_start[jy * ncx + jx1 + 1]
+        if image:
+            tx, ty = _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor,
+                                mx, cx, my, cy, rho0, gx, gy)
+        else:
+            tx, ty = _row_real(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor)
+        sx += tx
+        sy += ty
+    return sx, sy
 
 
-@numba.njit(cache=True)
-def sph_pressure_gradient(x, y, p, vol, n_own, n_all, radius, cell, x0, y0, ncx, ncy,
-                          cell_start, cell_order, bkind, lx, ly, h, rho0, gx, gy,
-                          out_gx, out_gy):
+@numba.njit(cache=True, error_model="numpy")
+def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0, y0,
+                          ncx, ncy, cell_start, bkind, lx, ly, h, rho0, gx, gy,
+                          want_min, out_gx, out_gy):
     """SPH pressure gradient (Pa/m), METHOD.md eq. 7, for the owned particles.
 
     <grad p>_a = sum_b (p_a + p_b) dW/dr(r_ab, radius/3) (x_a - x_b)/r_ab V_b over
-    b != a within ``radius`` (m): owned 0..n_own-1 and ghosts n_own..n_all-1, all in
-    the cell list (bin side ``cell`` >= radius, see build_cell_list). p absolute (Pa),
-    vol V_b (m^2). bkind (int64[4, n]: boundary faces of the left, right, bottom, top
-    sides, 1 = prescribed velocity; gimp_par/boundary.py) at x = 0, lx, y = 0, ly (m),
-    faces of side h: each wall (the face level with a) within the radius of a adds the
-    mirror images b' of all
+    b != a within ``radius`` (m): owned and ghost particles, given as the copies
+    xs, ys, ps (absolute pressure, Pa), vs (V_b, m^2) sorted by bin with ``order``
+    (build_cell_list over n_all particles, bin side ``cell`` >= radius, then
+    gather_by_bin); order[k] < n_own marks an owned particle. bkind (int64[4, n]:
+    boundary faces of the left, right, bottom, top sides, 1 = prescribed velocity;
+    gimp_par/boundary.py) at x = 0, lx, y = 0, ly (m), faces of side h: each wall (the
+    face level with a) within the radius of a adds the mirror images b' of all
     particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0 in
     kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
-    Writes out_gx[a], out_gy[a] for a < n_own. Returns the smallest distance (m)
-    between an owned particle and a real neighbour (inf if none).
+    Writes out_gx[i], out_gy[i] for the owned particles i = order[k] < n_own. Returns,
+    if want_min, the smallest distance (m) within the radius between an owned particle
+    and another real one (inf if none; 0 for coincident particles), else inf.
     """
     if cell < radius:
         raise ValueError("sph_pressure_gradient: cell list bin smaller than the radius")
     hs = radius / 3.0
+    coef = 7.0 / (478.0 * math.pi * hs * hs) / hs  # quintic dW/dr = coef * D(q)
+    inv_hs = 1.0 / hs
     r2max = radius * radius
-    dmin = np.inf
-    for a in range(n_own):
-        sx, sy, rmin = _image_sum(a, 1.0, 0.0, 1.0, 0.0, True, x, y, p, vol, r2max, hs,
-                                  cell, x0, y0, ncx, ncy, cell_start, cell_order,
-                                  rho0, gx, gy)
-        if rmin < dmin:
-            dmin = rmin
-        if (x[a] >= radius and lx - x[a] >= radius and y[a] >= radius
-                and ly - y[a] >= radius):
-            out_gx[a] = sx  # no side within the radius: no images
-            out_gy[a] = sy
+    r2floor = 1e-24 * r2max
+    dmin2 = np.inf
+    for k in range(n_all):
+        a = order[k]
+        if a >= n_own:
             continue
-        walls = side_faces(x[a], y[a], bkind, lx, ly, h)
-        # images: per axis 0 = none, 1 = low wall (x=0 / y=0), 2 = high wall (lx / ly);
-        # every combination of reachable walls, one reflection per axis at most
-        # (corners give the doubly reflected images)
-        for kx in range(3):
-            if kx == 1 and not (walls[0] != 0 and x[a] < radius):
-                continue
-            if kx == 2 and not (walls[1] != 0 and lx - x[a] < radius):
-                continue
-            mx = 1.0 if kx == 0 else -1.0
-            cx = 2.0 * lx if kx == 2 else 0.0
-            for ky in range(3):
-                if kx == 0 and ky == 0:
+        xa = xs[k]
+        ya = ys[k]
+        pa = ps[k]
+        sx, sy = _bins_sum(xa, ya, xa, ya, pa, False, 1.0, 0.0, 1.0, 0.0, xs, ys, ps, vs,
+                           inv_hs, r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0,
+                           gx, gy)
+        if want_min:
+            ix = _bin_index(xa, x0, cell, ncx)
+            iy = _bin_index(ya, y0, cell, ncy)
+            jx0 = max(ix - 1, 0)
+            jx1 = min(ix + 1, ncx - 1)
+            for jy in range(max(iy - 1, 0), min(iy + 2, ncy)):
+                rr = _row_min(xa, ya, cell_start[jy * ncx + jx0],
+                              cell_start[jy * ncx + jx1 + 1], xs, ys, k)
+                if rr < dmin2 and rr < r2max:
+                    dmin2 = rr
+        if not (xa >= radius and lx - xa >= radius and ya >= radius
+                and ly - ya >= radius):
+            walls = side_faces(xa, ya, bkind, lx, ly, h)
+            # images: per axis 0 = none, 1 = low wall (x=0 / y=0), 2 = high wall (lx /
+            # ly); every combination of reachable walls, one reflection per axis at most
+            # (corners give the doubly reflected images)
+            for kx in range(3):
+                if kx == 1 and not (walls[0] != 0 and xa < radius):
                     continue
-                if ky == 1 and not (walls[2] != 0 and y[a] < radius):
+                if kx == 2 and not (walls[1] != 0 and lx - xa < radius):
                     continue
-                if ky == 2 and not (walls[3] != 0 and ly - y[a] < radius):
-                    continue
-                my = 1.0 if ky == 0 else -1.0
-                cy = 2.0 * ly if ky == 2 else 0.0
-                tx, ty, _ = _image_sum(a, mx, cx, my, cy, False, x, y, p, vol, r2max,
-                                       hs, cell, x0, y0, ncx, ncy, cell_start,
-                                       cell_order, rho0, gx, gy)
-                sx += tx
-                sy += ty
-        out_gx[a] = sx
-        out_gy[a] = sy
-    return dmin
+                mx = 1.0 if kx == 0 else -1.0
+                cx = 2.0 * lx if kx == 2 else 0.0
+                for ky in range(3):
+                    if kx == 0 and ky == 0:
+                        continue
+                    if ky == 1 and not (walls[2] != 0 and ya < radius):
+                        continue
+                    if ky == 2 and not (walls[3] != 0 and ly - ya < radius):
+                        continue
+                    my = 1.0 if ky == 0 else -1.0
+                    cy = 2.0 * ly if ky == 2 else 0.0
+                    # the map is an involution: search the bins around a's image
+                    tx, ty = _bins_sum(mx * xa + cx, my * ya + cy, xa, ya, pa, True,
+                                       mx, cx, my, cy, xs, ys, ps, vs, inv_hs, r2floor,
+                                       cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy)
+                    sx += tx
+                    sy += ty
+        out_gx[a] = coef * sx
+        out_gy[a] = coef * sy
+    return math.sqrt(dmin2)
 
 
 # ------------------------------------------------------ lattice normalisation
