@@ -29,7 +29,7 @@ FA_RHO_U, FA_USTAR, FA_UOLD, FA_UW, FA_RHO_V, FA_VSTAR, FA_VOLD, FA_VW = range(8
 N_FACE_FIELDS = 8
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def cell_is_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     """Whether cell (i, j) lies in one of the obstacles (rows [i0, i1, j0, j1) in cells)."""
     for k in range(obstacles.shape[0]):
@@ -38,19 +38,19 @@ def cell_is_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     return False
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def u_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     """The u face (i, j), between cells (i-1, j) and (i, j), touches an obstacle."""
     return cell_is_solid(i - 1, j, obstacles) or cell_is_solid(i, j, obstacles)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def v_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     """The v face (i, j), between cells (i, j-1) and (i, j), touches an obstacle."""
     return cell_is_solid(i, j - 1, obstacles) or cell_is_solid(i, j, obstacles)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def u_face_prescribed(i: int, j: int, nxc: int, bkind: np.ndarray, bvel: np.ndarray,
                       obstacles: np.ndarray) -> tuple[bool, float]:
     """Whether the u face (i, j) prescribes its velocity, and that velocity (m/s)."""
@@ -61,7 +61,7 @@ def u_face_prescribed(i: int, j: int, nxc: int, bkind: np.ndarray, bvel: np.ndar
     return u_face_solid(i, j, obstacles), 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def v_face_prescribed(i: int, j: int, nyc: int, bkind: np.ndarray, bvel: np.ndarray,
                       obstacles: np.ndarray) -> tuple[bool, float]:
     """Whether the v face (i, j) prescribes its velocity, and that velocity (m/s)."""
@@ -72,13 +72,13 @@ def v_face_prescribed(i: int, j: int, nyc: int, bkind: np.ndarray, bvel: np.ndar
     return v_face_solid(i, j, obstacles), 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def _ghost_tangential(value: float, noslip: int) -> float:
     """Mirror value of a tangential velocity across a wall (no-slip: -u, free-slip/open: u)."""
     return -value if noslip == 1 else value
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def face_velocities(
     acc: np.ndarray,
     prev: np.ndarray,
@@ -110,6 +110,7 @@ def face_velocities(
     """
     gny, gnx = acc.shape[0], acc.shape[1]
     h2 = h * h
+    has_obstacles = obstacles.shape[0] > 0
     for jl in range(gny):
         j = gj0 + jl
         for il in range(gnx):
@@ -120,7 +121,17 @@ def face_velocities(
                 mom = acc[jl, il, F_PU]
                 m_air = air_mass - m if m < air_mass else 0.0
                 u_old = (mom + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
-                wall, u_wall = u_face_prescribed(i, j, nxc, bkind, bvel, obstacles)
+                # u_face_prescribed, inline: as a call it cost 10x this loop's other work
+                wall = False
+                u_wall = 0.0
+                if i == 0 and bkind[0, j] == 1:
+                    wall = True
+                    u_wall = bvel[0, j]
+                elif i == nxc and bkind[1, j] == 1:
+                    wall = True
+                    u_wall = bvel[1, j]
+                elif has_obstacles:
+                    wall = u_face_solid(i, j, obstacles)
                 faces[jl, il, FA_RHO_U] = (m + m_air) / h2
                 if wall:
                     faces[jl, il, FA_UOLD] = mom / m if m > 0.0 else u_wall
@@ -163,7 +174,17 @@ def face_velocities(
                 mom = acc[jl, il, F_PV]
                 m_air = air_mass - m if m < air_mass else 0.0
                 v_old = (mom + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
-                wall, v_wall = v_face_prescribed(i, j, nyc, bkind, bvel, obstacles)
+                # v_face_prescribed, inline
+                wall = False
+                v_wall = 0.0
+                if j == 0 and bkind[2, i] == 1:
+                    wall = True
+                    v_wall = bvel[2, i]
+                elif j == nyc and bkind[3, i] == 1:
+                    wall = True
+                    v_wall = bvel[3, i]
+                elif has_obstacles:
+                    wall = v_face_solid(i, j, obstacles)
                 faces[jl, il, FA_RHO_V] = (m + m_air) / h2
                 if wall:
                     faces[jl, il, FA_VOLD] = mom / m if m > 0.0 else v_wall
@@ -202,7 +223,7 @@ def face_velocities(
                 faces[jl, il, FA_VW] = 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def prev_mix(
     acc: np.ndarray,
     prev: np.ndarray,
@@ -219,7 +240,7 @@ def prev_mix(
     return (acc[jl, il, fp] + m_air * prev[jl, il, snew]) / (m + m_air)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def assemble(
     faces: np.ndarray,
     gi0: int,
@@ -308,7 +329,7 @@ def assemble(
             row += 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def project(
     faces: np.ndarray,
     acc: np.ndarray,
@@ -335,6 +356,7 @@ def project(
     pres: cell pressures (Pa) on the pressure DMDA's ghosted local array, origin
     (pi0, pj0); state: owned (ny, nx, 8) block for nodes `[ni0, ni1) x [nj0, nj1)`.
     """
+    has_obstacles = obstacles.shape[0] > 0
     for j in range(nj0, nj1):
         jl = j - gj0
         for i in range(ni0, ni1):
@@ -342,7 +364,17 @@ def project(
             so = state[j - nj0, i - ni0]
             # u face
             if i <= nxc and j < nyc:
-                wall, u_wall = u_face_prescribed(i, j, nxc, bkind, bvel, obstacles)
+                # u_face_prescribed, inline: as a call it cost 10x this loop's other work
+                wall = False
+                u_wall = 0.0
+                if i == 0 and bkind[0, j] == 1:
+                    wall = True
+                    u_wall = bvel[0, j]
+                elif i == nxc and bkind[1, j] == 1:
+                    wall = True
+                    u_wall = bvel[1, j]
+                elif has_obstacles:
+                    wall = u_face_solid(i, j, obstacles)
                 if wall:
                     unew = u_wall
                 else:
@@ -362,7 +394,17 @@ def project(
                 so[S_UW] = 0.0
             # v face
             if i < nxc and j <= nyc:
-                wall, v_wall = v_face_prescribed(i, j, nyc, bkind, bvel, obstacles)
+                # v_face_prescribed, inline
+                wall = False
+                v_wall = 0.0
+                if j == 0 and bkind[2, i] == 1:
+                    wall = True
+                    v_wall = bvel[2, i]
+                elif j == nyc and bkind[3, i] == 1:
+                    wall = True
+                    v_wall = bvel[3, i]
+                elif has_obstacles:
+                    wall = v_face_solid(i, j, obstacles)
                 if wall:
                     vnew = v_wall
                 else:
@@ -388,7 +430,7 @@ def project(
                 so[S_MC] = 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def max_divergence(
     state: np.ndarray, gi0: int, gj0: int, ci0: int, ci1: int, cj0: int, cj1: int, h: float
 ) -> float:
