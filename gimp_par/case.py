@@ -539,7 +539,13 @@ WALL_TYPES = ("free-slip", "no-slip", "open")
 SIDES = ("left", "right", "bottom", "top")
 NAME_PATTERN = r"[A-Za-z0-9_.-]+"
 IDENT_PATTERN = r"[A-Za-z0-9_]+"
-PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"))
+# GAMG's levels smoothed by one local symmetric SOR sweep (Richardson), not by PETSc's
+# default Chebyshev/Jacobi: no eigenvalue estimate per set-up, which halves the set-up;
+# measured solve per step -29% (a/h 80, 4 x 4 per cell), -20% (a/h 160), -18% (the
+# paper's case on 2 ranks) at the same tolerance (docs/performance.md)
+PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
+                  ("mg_levels_ksp_type", "richardson"), ("mg_levels_pc_type", "sor"),
+                  ("mg_levels_ksp_max_it", "1"))
 PETSC_PREFIX = "pressure_"
 
 
