@@ -247,7 +247,8 @@ def test_smoke_study_runs_tabulates_and_resumes(tmp_path: Path) -> None:
             "mass_change",
         ):
             assert math.isfinite(float(r[k])), (k, r)
-    assert (out / "results.md").read_text().count("| 10 |") == 2
+    table = (out / "results.md").read_text().splitlines()
+    assert sum(line.startswith("| 10 |") for line in table) == 2  # a row per run, a/h 10
     assert (out / "plots" / "error_vs_wall.png").is_file()
     mtimes = {p: p.stat().st_mtime_ns for p in out.glob("*/run.json")}
     assert len(mtimes) == 2
