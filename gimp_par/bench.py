@@ -11,10 +11,10 @@ particle spacing = 0.146 m / (a/h), the 0.584 m tank unchanged; 2 (a/h)^2 partic
 The run builds the simulation (no output directory), takes W warm-up steps (numba JIT
 loading, first GAMG set-up), resets the phase timers and PETSc event counters, then
 times N steps: the loop of Simulation.run without its handlers. A few warm-up steps
-leave the particles near their initial lattice, where the kernels' branches are always
-predicted: a developed flow costs more (the million-particle case 1.38x on 2 ranks after
-200 warm-up steps; docs/performance.md), so give `--warmup` a few hundred steps to
-measure one. Rank 0 prints a table;
+leave the particles near their initial lattice, where the kernels' memory accesses and
+remaining branches are most regular: a developed flow costs more (the million-particle
+case 1.17x on 2 ranks after 200 warm-up steps; docs/performance.md), so give `--warmup` a
+few hundred steps to measure one. Rank 0 prints a table;
 `--json FILE` writes everything. Times are the maximum over ranks; per particle-step
 costs divide by the global particle count. Memory is the peak resident set
 (getrusage ru_maxrss) per rank, which includes the Python/numba/PETSc baseline

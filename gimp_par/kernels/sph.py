@@ -224,6 +224,22 @@ def gather_by_bin(order, n, x, y, p, vol, xs, ys, ps, vs):
 
 
 @numba.njit(**_VECTOR)
+def _dwdr_over_r(rr, inv_hs, r2floor):
+    """D(q) / r (1/m) for the squared distance rr (m^2), floored at r2floor: the quintic's
+    dW/dr without its constant sigma/hs, pieces clipped with max(., 0), q = r/hs."""
+    rr = max(rr, r2floor)
+    inv_r = 1.0 / math.sqrt(rr)
+    q = rr * inv_r * inv_hs
+    t3 = max(3.0 - q, 0.0)
+    t2 = max(2.0 - q, 0.0)
+    t1 = max(1.0 - q, 0.0)
+    t3 *= t3
+    t2 *= t2
+    t1 *= t1
+    return (-5.0 * t3 * t3 + 30.0 * t2 * t2 - 75.0 * t1 * t1) * inv_r
+
+
+@numba.njit(**_VECTOR)
 def _row_real(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor):
     """sum_b (p_a + p_b) D(q_b) V_b (x_a - x_b) / r_b over b in [lo, hi) of the sorted
     copies, D the quintic's dW/dr without its constant sigma/hs (q = r/hs)."""
@@ -232,17 +248,7 @@ def _row_real(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor):
     for m in range(lo, hi):
         dx = xa - xs[m]
         dy = ya - ys[m]
-        rr = max(dx * dx + dy * dy, r2floor)
-        inv_r = 1.0 / math.sqrt(rr)
-        q = rr * inv_r * inv_hs
-        t3 = max(3.0 - q, 0.0)
-        t2 = max(2.0 - q, 0.0)
-        t1 = max(1.0 - q, 0.0)
-        t3 *= t3
-        t2 *= t2
-        t1 *= t1
-        d = -5.0 * t3 * t3 + 30.0 * t2 * t2 - 75.0 * t1 * t1
-        f = (pa + ps[m]) * d * vs[m] * inv_r
+        f = (pa + ps[m]) * vs[m] * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
         sx += f * dx
         sy += f * dy
     return sx, sy
@@ -260,18 +266,8 @@ def _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, mx, cx, my, 
         yb = my * ys[m] + cy
         dx = xa - xb
         dy = ya - yb
-        rr = max(dx * dx + dy * dy, r2floor)
-        inv_r = 1.0 / math.sqrt(rr)
-        q = rr * inv_r * inv_hs
-        t3 = max(3.0 - q, 0.0)
-        t2 = max(2.0 - q, 0.0)
-        t1 = max(1.0 - q, 0.0)
-        t3 *= t3
-        t2 *= t2
-        t1 *= t1
-        d = -5.0 * t3 * t3 + 30.0 * t2 * t2 - 75.0 * t1 * t1
         pb = ps[m] + rho0 * (gx * (xb - xs[m]) + gy * (yb - ys[m]))
-        f = (pa + pb) * d * vs[m] * inv_r
+        f = (pa + pb) * vs[m] * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
         sx += f * dx
         sy += f * dy
     return sx, sy
