@@ -25,7 +25,8 @@ def boundary_kinds(walls, lx, ly, h):
     return np.repeat(np.asarray(walls, np.int64)[:, None], n, axis=1)
 
 
-def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, -G)):
+def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, -G),
+             want_min=True):
     """Cell list over [-radius, lx+radius] x [-radius, ly+radius], then the gradient."""
     n = len(x)
     n_own = n if n_own is None else n_own
@@ -42,7 +43,7 @@ def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, 
     oy = np.full(n, np.nan)
     dmin = sph.sph_pressure_gradient(
         xs, ys, ps, vs, co, n_own, n, radius, cell, x0, y0, ncx, ncy, cs,
-        boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], True,
+        boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], want_min,
         ox, oy)
     return ox, oy, dmin
 
@@ -379,3 +380,22 @@ def test_order_independence_and_ghosts():
     assert np.max(np.abs(ox[:own.size] - gx[own])) < tol
     assert np.max(np.abs(oy[:own.size] - gy[own])) < tol
     assert np.all(np.isnan(ox[own.size:]))  # ghosts are not written
+
+
+def test_smallest_distance_only_when_wanted():
+    """Without the distance pass the gradient is bit for bit the same and the distance
+    is inf; with it, the brute-force smallest distance to another particle."""
+    rng = np.random.default_rng(9)
+    x, y = lattice(10, 8, S)
+    x += rng.uniform(-0.3, 0.3, x.size) * S
+    y += rng.uniform(-0.3, 0.3, y.size) * S
+    p = RHO * G * (8 * S - y)
+    vol = np.full(x.size, S * S)
+    gx, gy, dmin = gradient(x, y, p, vol, R, [1, 1, 1, 0], 10 * S, 8 * S)
+    hx, hy, none = gradient(x, y, p, vol, R, [1, 1, 1, 0], 10 * S, 8 * S, want_min=False)
+    np.testing.assert_array_equal(gx, hx)
+    np.testing.assert_array_equal(gy, hy)
+    assert none == np.inf
+    d = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
+    np.fill_diagonal(d, np.inf)
+    assert dmin == pytest.approx(d.min(), rel=1e-12)
