@@ -207,8 +207,8 @@ def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
 # with max(., 0), so pairs beyond the radius add exactly 0, and a pair at distance 0
 # (the particle itself) adds f * 0 = 0. LLVM then vectorises them (AVX2 here); that needs
 # error_model="numpy" (no ZeroDivisionError branch) and reassociation of the two sums.
-# Measured on 409,600 particles: 2.2x faster on a lattice, 2.5-3x on a lattice jittered by
-# 0.3 spacing, where the branchy loop mispredicts (docs/performance.md).
+# Measured on 409,600 particles: 1.5-2.1x faster on a lattice, 2.0-2.9x on a lattice
+# jittered by 0.3 spacing, where the branchy loop mispredicted (docs/performance.md).
 _VECTOR = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz", "arcp"})
 
 
