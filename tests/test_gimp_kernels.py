@@ -230,17 +230,25 @@ def test_g2p_reproduces_linear_field(l):
     np.testing.assert_allclose(ov, lin_v(x, y), rtol=0, atol=1e-12)
 
 
+def _random_state(rng, included):
+    """A state with random old/new face velocities and each valid face included with
+    probability `included`."""
+    st = _zeros_state()
+    shp = st.shape[:2]
+    for f in (gk.S_UOLD, gk.S_UNEW, gk.S_VOLD, gk.S_VNEW):
+        st[..., f] = rng.standard_normal(shp)
+    st[..., gk.S_UW] = (rng.uniform(size=shp) < included) * _valid_mask("u", -GW, -GW, shp)
+    st[..., gk.S_VW] = (rng.uniform(size=shp) < included) * _valid_mask("v", -GW, -GW, shp)
+    return st
+
+
 def test_g2p_matches_bruteforce_s():
     rng = np.random.default_rng(5)
     l, alpha, n = H / 4, 0.9, 40
     x, y = _random_particles(rng, n, l)
     up, vp = rng.standard_normal(n), rng.standard_normal(n)
-    st = _zeros_state()
+    st = _random_state(rng, 0.7)
     shp = st.shape[:2]
-    for f in (gk.S_UOLD, gk.S_UNEW, gk.S_VOLD, gk.S_VNEW):
-        st[..., f] = rng.standard_normal(shp)
-    st[..., gk.S_UW] = (rng.uniform(size=shp) < 0.7) * _valid_mask("u", -GW, -GW, shp)
-    st[..., gk.S_VW] = (rng.uniform(size=shp) < 0.7) * _valid_mask("v", -GW, -GW, shp)
     ou, ov = np.empty(n), np.empty(n)
     assert gk.g2p(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha, ou, ov) == 0
     for loc, fo, fn, fw, vel, out in (("u", gk.S_UOLD, gk.S_UNEW, gk.S_UW, up, ou),
@@ -323,12 +331,8 @@ def test_g2p_with_increment_is_g2p_plus_pic_of_the_increment():
     l, alpha, n = H / 4, 0.9, 300
     x, y = _random_particles(rng, n, l)
     up, vp = rng.standard_normal(n), rng.standard_normal(n)
-    st = _zeros_state()
+    st = _random_state(rng, 0.5)
     shp = st.shape[:2]
-    for f in (gk.S_UOLD, gk.S_UNEW, gk.S_VOLD, gk.S_VNEW):
-        st[..., f] = rng.standard_normal(shp)
-    st[..., gk.S_UW] = (rng.uniform(size=shp) < 0.5) * _valid_mask("u", -GW, -GW, shp)
-    st[..., gk.S_VW] = (rng.uniform(size=shp) < 0.5) * _valid_mask("v", -GW, -GW, shp)
     star = rng.standard_normal((*shp, 3))
     ou, ov, du, dv = (np.full(n, np.nan) for _ in range(4))
     assert gk.g2p_with_increment(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha,

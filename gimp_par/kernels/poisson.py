@@ -50,26 +50,11 @@ def v_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     return cell_is_solid(i, j - 1, obstacles) or cell_is_solid(i, j, obstacles)
 
 
-@nb.njit(cache=True, error_model="numpy")
-def u_face_prescribed(i: int, j: int, nxc: int, bkind: np.ndarray, bvel: np.ndarray,
-                      obstacles: np.ndarray) -> tuple[bool, float]:
-    """Whether the u face (i, j) prescribes its velocity, and that velocity (m/s)."""
-    if i == 0 and bkind[0, j] == 1:
-        return True, bvel[0, j]
-    if i == nxc and bkind[1, j] == 1:
-        return True, bvel[1, j]
-    return u_face_solid(i, j, obstacles), 0.0
-
-
-@nb.njit(cache=True, error_model="numpy")
-def v_face_prescribed(i: int, j: int, nyc: int, bkind: np.ndarray, bvel: np.ndarray,
-                      obstacles: np.ndarray) -> tuple[bool, float]:
-    """Whether the v face (i, j) prescribes its velocity, and that velocity (m/s)."""
-    if j == 0 and bkind[2, i] == 1:
-        return True, bvel[2, i]
-    if j == nyc and bkind[3, i] == 1:
-        return True, bvel[3, i]
-    return v_face_solid(i, j, obstacles), 0.0
+# A face prescribes its velocity (it is a wall or an inflow) when it lies on a side whose
+# boundary face there has kind 1 (the velocity is that face's bvel), or when it touches an
+# obstacle (velocity 0). face_velocities and project test this inline, per face: as a
+# numba helper (tried: a (bool, float) result, a float with NaN for "no", inline="always")
+# it cost 7-10x the rest of their loops; inline, with the obstacle test hoisted, it is free.
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -121,7 +106,7 @@ def face_velocities(
                 mom = acc[jl, il, F_PU]
                 m_air = air_mass - m if m < air_mass else 0.0
                 u_old = (mom + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
-                # u_face_prescribed, inline: as a call it cost 10x this loop's other work
+                # prescribed u face (rule above the kernels; inline on purpose)
                 wall = False
                 u_wall = 0.0
                 if i == 0 and bkind[0, j] == 1:
@@ -174,7 +159,7 @@ def face_velocities(
                 mom = acc[jl, il, F_PV]
                 m_air = air_mass - m if m < air_mass else 0.0
                 v_old = (mom + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
-                # v_face_prescribed, inline
+                # prescribed v face (rule above the kernels; inline on purpose)
                 wall = False
                 v_wall = 0.0
                 if j == 0 and bkind[2, i] == 1:
@@ -364,7 +349,7 @@ def project(
             so = state[j - nj0, i - ni0]
             # u face
             if i <= nxc and j < nyc:
-                # u_face_prescribed, inline: as a call it cost 10x this loop's other work
+                # prescribed u face (rule above the kernels; inline on purpose)
                 wall = False
                 u_wall = 0.0
                 if i == 0 and bkind[0, j] == 1:
@@ -394,7 +379,7 @@ def project(
                 so[S_UW] = 0.0
             # v face
             if i < nxc and j <= nyc:
-                # v_face_prescribed, inline
+                # prescribed v face (rule above the kernels; inline on purpose)
                 wall = False
                 v_wall = 0.0
                 if j == 0 and bkind[2, i] == 1:
