@@ -213,6 +213,7 @@ class Method:
     air_density_ratio: float
     wall_beta_width: float
     sph_velocity_base: str = "grid"
+    pressure_band: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -694,6 +695,13 @@ SCHEMA: tuple[Table, ...] = (
             "\"particle\" = v_p^n + dt (g - <grad p>/rho) (METHOD.md's proposal). The paper "
             "gives no formula; docs/validation.md measures both.",
             check=one_of("particle", "grid")),
+        Key("pressure_band", INT, 0, "Cells the pressure solve treats as unknowns: 0 = "
+            "every cell (the paper); d >= 2 = only the cells within d cells of particle "
+            "mass, the others held at the light phase's hydrostatic pressure with the "
+            "light phase at rest there (not in the paper: docs/method.md, section "
+            "Pressure band, measures the trade). Needs an open side or an outflow.",
+            "cells", Check("0 or an integer in [2, 64]", lambda v: v == 0 or 2 <= v <= 64),
+            note="each rank needs d + 1 cells per direction"),
     )),
     Table("time", "Duration and time step: give exactly one of `dt` (fixed step) and `cfl` "
           "(adaptive step).", (
@@ -1045,6 +1053,13 @@ def _build(values: dict[str, Any], source: str, text: str,
     ):
         raise CaseError("inflows[0]", "(closed tank)", "an incompressible fluid needs a way "
                         "out: open a side (tank.walls) or add an outflow")
+
+    band = int(v["method.pressure_band"])
+    if band and not (any(w == "open" for w in walls_by_side.values())
+                     or any(q.kind == "outflow" for q in ports)):
+        raise CaseError("method.pressure_band", band, "needs an open side or an outflow "
+                        "(the held cells take the light phase's pressure, which a closed "
+                        "tank does not fix); use 0 in a closed tank")
 
     probes: list[Probe] = []
     for name, (px, py) in v["probes"]:

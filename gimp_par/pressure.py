@@ -12,6 +12,15 @@ be balanced by cells while the particle phases are balanced by particles. When t
 splits differ, each step moves the faces the assembly needs (one cell beyond the owned
 ones) to the solve's split and the pressures the projection needs back (balance.BoxMove,
 planned once).
+
+With a pressure band (`method.pressure_band = d > 0`, gimp_par/band.py) the cells far
+from the mass are held at the light phase's hydrostatic pressure: their rows are the
+identity and the solved rows next to them carry the held pressure on their right-hand
+side, so the matrix stays symmetric and splits into the band's block and the identity.
+The KSP then solves only the band's block, a sub-matrix (MatCreateSubMatrix) whose rows
+are re-dealt evenly over the ranks; it is rebuilt (with a fresh preconditioner) only
+when the band is, and between builds only its values are refreshed, so GAMG reuses its
+set-up as it does for the whole matrix.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from gimp_par import balance
+from gimp_par.band import PressureBand
 from gimp_par.boundary import is_closed
 from gimp_par.case import PETSC_DEFAULTS, PETSC_PREFIX
 from gimp_par.errors import SimulationError
@@ -30,6 +40,7 @@ from gimp_par.kernels import poisson
 
 # the face fields the assembly reads (moved to the solve's split when it differs)
 ASSEMBLY_FIELDS = (poisson.FA_RHO_U, poisson.FA_USTAR, poisson.FA_RHO_V, poisson.FA_VSTAR)
+BANDED_ASSEMBLY_FIELDS = (*ASSEMBLY_FIELDS, poisson.FA_HELD)
 
 # the case schema documents both (docs/case_schema.md)
 PREFIX = PETSC_PREFIX
@@ -44,6 +55,8 @@ class SolveStats:
     residual: float
     reason: int
     fallback: bool = False
+    unknowns: int = 0  # rows the KSP solved (all cells, or the band's)
+    rebuilt: bool = False  # the band (and its sub-matrix and preconditioner) was rebuilt
 
 
 _pushed: set[str] = set()
@@ -70,11 +83,22 @@ def push_options(case_options: tuple[tuple[str, str], ...]) -> None:
 
 
 class PressureSolver:
-    """Assembles and solves `sum_f k_f (p_c - p_nb) = rhs` on the owned cells of `grid`."""
+    """Assembles and solves `sum_f k_f (p_c - p_nb) = rhs` on the owned cells of `grid`.
 
-    def __init__(self, grid: Grid, rho0: float, even_split: bool = True) -> None:
+    band: `method.pressure_band` in cells (0 = every cell is an unknown); light: the light
+    phase's hydrostatic pressure `eps_rho (ref + gx x + gy y)` as (eps_rho kg/m^3, ref
+    m^2/s^2, gx, gy m/s^2), required with a band.
+    """
+
+    def __init__(self, grid: Grid, rho0: float, even_split: bool = True, band: int = 0,
+                 light: tuple[float, float, float, float] | None = None) -> None:
         self.grid = grid
         self.rho0 = rho0
+        if band and light is None:
+            raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
+        self.band = PressureBand(grid, band) if band else None
+        self.light = light if light is not None else (0.0, 0.0, 0.0, 0.0)
+        self._assembly_fields = BANDED_ASSEMBLY_FIELDS if band else ASSEMBLY_FIELDS
         self._own_cda = None
         if even_split and grid.comm.Get_size() > 1:
             even = PETSc.DMDA().create(
@@ -99,9 +123,11 @@ class PressureSolver:
             px = len(lx) - 1
             self.rank_cells = [Box(int(lx[r % px]), int(lx[r % px + 1]), int(ly[r // px]),
                                    int(ly[r // px + 1])) for r in range(size)]
-            # faces of the owned cells and their east/north neighbours (nodes i1, j1)
+            # faces of the owned cells and their east/north neighbours (nodes i1, j1), and
+            # the ring of cells around them (whether a neighbour is held: FA_HELD)
             node_boxes = [grid.rank_node_box(r) for r in range(size)]
-            face_boxes = [Box(b.i0, b.i1 + 1, b.j0, b.j1 + 1) for b in self.rank_cells]
+            face_boxes = [Box(max(b.i0 - 1, 0), b.i1 + 1, max(b.j0 - 1, 0), b.j1 + 1)
+                          for b in self.rank_cells]
             # the projection reads the pressure one cell around the grid's owned nodes
             pres_boxes = [
                 Box(max(b.i0 - 1, 0), min(b.i1 + 1, grid.nxc), max(b.j0 - 1, 0),
@@ -113,8 +139,9 @@ class PressureSolver:
             fb = face_boxes[grid.comm.Get_rank()]
             self._face_origin = (fb.i0, fb.j0)
             self._solve_faces = np.ones((*fb.shape, poisson.N_FACE_FIELDS))
+            self._solve_faces[..., poisson.FA_HELD] = 0.0
             self._face_move = balance.BoxMove(grid.comm, node_boxes, face_boxes,
-                                              (len(ASSEMBLY_FIELDS),))
+                                              (len(self._assembly_fields),))
             self._pres_move = balance.BoxMove(grid.comm, self.rank_cells, pres_boxes)
             self._pres = np.empty(self._pres_move.shape)
         else:
@@ -136,14 +163,19 @@ class PressureSolver:
         if closed:
             self.nullspace = PETSc.NullSpace().create(constant=True, comm=self.A.getComm())
             self.A.setNullSpace(self.nullspace)
-        self.ksp = self._new_ksp()
         self.faces = np.zeros((*grid.ghost_nodes.shape, poisson.N_FACE_FIELDS))
+        # the band's block: its rows, sub-matrix, vectors and the scatter from the whole
+        # vectors (built by _build_block), and the owned rows that are held
+        self._block: dict[str, PETSc.Object] = {}
+        self._held_rows = np.zeros(0, np.int64)
+        self._band_changed = False
+        self.ksp = self._new_ksp(self.A) if self.band is None else None
 
-    def _new_ksp(self) -> PETSc.KSP:
+    def _new_ksp(self, A: PETSc.Mat) -> PETSc.KSP:
         """The main KSP (CG + GAMG by default) under the options prefix `pressure_`."""
-        ksp = PETSc.KSP().create(comm=self.A.getComm())
+        ksp = PETSc.KSP().create(comm=A.getComm())
         ksp.setOptionsPrefix(PREFIX)
-        ksp.setOperators(self.A)
+        ksp.setOperators(A)
         ksp.setInitialGuessNonzero(True)
         ksp.setFromOptions()
         return ksp
@@ -205,6 +237,20 @@ class PressureSolver:
         )
         return self.faces
 
+    def update_band(self, acc: np.ndarray) -> None:
+        """Rebuild the pressure band if the mass left its core (or a fresh set-up is due)
+        and flag its held cells in `self.faces` (collective; no-op without a band).
+        acc: the summed P2G fields on the grid's ghosted node array."""
+        if self.band is None:
+            return
+        if not self.band.update(acc, force=self.fresh_setup_next or not self._block):
+            return
+        ring = self.grid.cell_ghost
+        gi0, gj0 = self.grid.origin
+        self.faces[ring.j0 - gj0:ring.j1 - gj0, ring.i0 - gi0:ring.i1 - gi0,
+                   poisson.FA_HELD] = self.band.held(ring)
+        self._band_changed = True
+
     def assemble(self, dt: float) -> None:
         """Refresh matrix values and right-hand side from `self.faces`."""
         g = self.grid
@@ -214,7 +260,7 @@ class PressureSolver:
         if self.decoupled:
             # the faces the solve's rows read, from the ranks owning them in the grid
             faces = self._face_move.run(self.faces[g.own_slice], self._solve_faces,
-                                        ASSEMBLY_FIELDS)
+                                        self._assembly_fields)
             gi0, gj0 = self._face_origin
         rhs = self.b.getArray()
         poisson.assemble(
@@ -232,9 +278,12 @@ class PressureSolver:
             self.rho0,
             g.bkind,
             g.obstacles,
+            self.band is not None,
+            *self.light,
             self.values,
             rhs,
         )
+        self._assembled_faces = (faces, gi0, gj0)
         self.A.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
         if self.nullspace is not None:
             self.nullspace.remove(self.b)
@@ -246,21 +295,29 @@ class PressureSolver:
         preconditioner indefinite, reason -8), the step is solved again from the same
         initial guess with CG + block-Jacobi/ICC(0) (prefix `pressure_fallback_`), which is
         always SPD: slower, but it keeps a long run alive. Only if that fails too does the
-        run stop.
+        run stop. With a band the fallback solves the whole (symmetric) matrix.
         """
         self.x.copy(self.x_guess)
-        if self.fresh_setup_next:
-            # GAMG reuses parts of its earlier set-ups (3.4x cheaper than a fresh one, and
-            # the iterations depend on that history): a periodic fresh set-up makes the run
-            # independent of where it was started, so a restart continues bit for bit
-            self.ksp.destroy()
-            self.ksp = self._new_ksp()
-            self.fresh_setup_next = False
-        self.ksp.setOperators(self.A)
-        self.ksp.solve(self.b, self.x)
-        reason = int(self.ksp.getConvergedReason())
-        stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(), reason)
-        if reason >= 0:
+        rebuilt = False
+        if self.band is not None:
+            rebuilt = self._band_changed
+            stats = self._solve_band()
+        else:
+            if self.fresh_setup_next:
+                # GAMG reuses parts of its earlier set-ups (3.4x cheaper than a fresh one,
+                # and the iterations depend on that history): a periodic fresh set-up makes
+                # the run independent of where it was started, so a restart continues bit
+                # for bit
+                self.ksp.destroy()
+                self.ksp = self._new_ksp(self.A)
+            self.ksp.setOperators(self.A)
+            self.ksp.solve(self.b, self.x)
+            stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
+                               int(self.ksp.getConvergedReason()),
+                               unknowns=self.grid.nxc * self.grid.nyc)
+        self.fresh_setup_next = False
+        stats.rebuilt = rebuilt
+        if stats.reason >= 0:
             return stats
         first = stats
         fb = self._fallback()
@@ -269,7 +326,8 @@ class PressureSolver:
         fb.solve(self.b, self.x)
         reason = int(fb.getConvergedReason())
         stats = SolveStats(
-            first.iterations + fb.getIterationNumber(), fb.getResidualNorm(), reason, True
+            first.iterations + fb.getIterationNumber(), fb.getResidualNorm(), reason, True,
+            first.unknowns, rebuilt,
         )
         self.fallbacks += 1
         if reason < 0:
@@ -280,6 +338,52 @@ class PressureSolver:
                 f"{reason}, {fb.getIterationNumber()} iterations, residual {stats.residual:.3e})",
             )
         return stats
+
+    def _build_block(self) -> None:
+        """The band's rows (re-dealt evenly over the ranks), their sub-matrix, vectors,
+        scatter and a fresh KSP (collective). The held rows are those flagged in the
+        faces the last assembly read."""
+        for obj in self._block.values():
+            obj.destroy()
+        if self.ksp is not None:
+            self.ksp.destroy()
+        faces, gi0, gj0 = self._assembled_faces
+        c = self.owned_cells
+        held = faces[c.j0 - gj0:c.j1 - gj0, c.i0 - gi0:c.i1 - gi0, poisson.FA_HELD] > 0.5
+        held = held.ravel()  # row-major (j outer), the order of the owned rows
+        self._held_rows = np.flatnonzero(held)
+        rstart, _ = self.A.getOwnershipRange()
+        mine = (rstart + np.flatnonzero(~held)).astype(PETSc.IntType)
+        rows = balance.even_deal(self.grid.comm, mine)
+        comm = self.A.getComm()
+        is_ = PETSc.IS().createGeneral(rows, comm=comm)
+        sub = self.A.createSubMatrix(is_, is_)
+        xs, bs = sub.createVecs()
+        self._block = {"is": is_, "A": sub, "x": xs, "b": bs,
+                       "scatter": PETSc.Scatter().create(self.x, is_, xs, None)}
+        self.ksp = self._new_ksp(sub)
+        self._band_changed = False
+
+    def _solve_band(self) -> SolveStats:
+        """Solve the band's block; the held rows take their right-hand side (p_h)."""
+        if self._band_changed or not self._block:
+            self._build_block()
+        else:
+            blk = self._block
+            self.A.createSubMatrix(blk["is"], blk["is"], submat=blk["A"])
+        blk = self._block
+        sc = blk["scatter"]
+        sc.scatter(self.b, blk["b"], addv=PETSc.InsertMode.INSERT_VALUES)
+        sc.scatter(self.x, blk["x"], addv=PETSc.InsertMode.INSERT_VALUES)
+        self.ksp.setOperators(blk["A"])
+        self.ksp.solve(blk["b"], blk["x"])
+        sc.scatter(blk["x"], self.x, addv=PETSc.InsertMode.INSERT_VALUES,
+                   mode=PETSc.ScatterMode.REVERSE)
+        if self._held_rows.size:
+            x, b = self.x.getArray(), self.b.getArray(readonly=True)
+            x[self._held_rows] = b[self._held_rows]  # identity rows: p = p_h
+        return SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
+                          int(self.ksp.getConvergedReason()), unknowns=blk["A"].getSize()[0])
 
     def _fallback(self) -> PETSc.KSP:
         """The robust fallback KSP (created on first use)."""
@@ -331,13 +435,18 @@ class PressureSolver:
             g.bkind,
             g.bvel,
             g.obstacles,
+            self.band is not None,
             state,
         )
 
     def destroy(self) -> None:
         """Free PETSc objects (collective)."""
-        for obj in (self.ksp, self.A, self.b, self.x, self.x_local, self.x_guess):
-            obj.destroy()
+        for obj in (self.ksp, self.A, self.b, self.x, self.x_local, self.x_guess,
+                    *self._block.values()):
+            if obj is not None:
+                obj.destroy()
+        if self.band is not None:
+            self.band.destroy()
         if self._fallback_ksp is not None:
             self._fallback_ksp.destroy()
         if self.nullspace is not None:

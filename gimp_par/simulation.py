@@ -37,7 +37,7 @@ from gimp_par.particles import (
     seeded_id_count,
 )
 from gimp_par.pressure import PressureSolver, SolveStats, push_options
-from gimp_par.step import Physics, Stepper, StepResult
+from gimp_par.step import Physics, Stepper, StepResult, light_phase_reference
 
 WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 # A run stops (reason energy_growth) when the total energy KE + PE rises above its initial
@@ -149,8 +149,15 @@ class Simulation:
     def _make_solvers(self) -> None:
         """The exchanger, pressure solver and stepper of `self.grid` (collective)."""
         self.exchanger = Exchanger(self.grid)
+        band = self.case.method.pressure_band
+        light = None
+        if band:
+            ref = light_phase_reference(self.grid, self.physics.gravity)
+            eps_rho = self.physics.air_density_ratio * self.physics.rho0
+            light = (eps_rho, ref, *self.physics.gravity)
         self.solver = PressureSolver(self.grid, self.case.fluid.density,
-                                     even_split=self.case.parallel.load_balance == "particles")
+                                     even_split=self.case.parallel.load_balance == "particles",
+                                     band=band, light=light)
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
 
     def rebalance(self) -> bool:
@@ -160,7 +167,8 @@ class Simulation:
             return False
         g, p = self.grid, self.parts
         split, _, _ = balance.choose_ownership(
-            self.comm, p.x, p.y, g.h, g.nxc, g.nyc, g.proc_sizes, g.ghost_width,
+            self.comm, p.x, p.y, g.h, g.nxc, g.nyc, g.proc_sizes,
+            max(g.ghost_width, self.case.method.pressure_band + 1),
             self.case.parallel.particle_cost, g.ownership)
         return self.relayout(split)
 

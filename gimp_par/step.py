@@ -171,6 +171,7 @@ class Stepper:
         t0 = T.add("p2g", t0)
 
         prev = g.local_view(g.state_local, N_STATE_FIELDS)
+        self.solver.update_band(acc)
         self.solver.compute_faces(
             acc,
             prev,

@@ -12,6 +12,11 @@ speed; `bkind`/`bvel`, gimp_par/boundary.py) and obstacle faces are not unknowns
 afterwards
 v_f = v*_f - dt / rho_f * (G p)_f. Face arrays are local ghosted `[jl, il]` arrays
 (design.md); a face's density is the P2G mass density with the light-phase floor.
+
+With a pressure band (gimp_par/band.py) the field FA_HELD of `faces` flags, per cell
+(i, j) at node (i, j), the cells held at the light phase's hydrostatic pressure
+`p_h = eps_rho (ref + gx x_c + gy y_c)`: their rows read `p_c = p_h`, and a solved row
+next to one moves `k_f p_h` to its right-hand side, so the matrix stays symmetric.
 """
 
 from __future__ import annotations
@@ -25,8 +30,10 @@ F_MU, F_PU, F_MV, F_PV, F_MC = 0, 1, 2, 3, 4
 S_UOLD, S_UNEW, S_UW, S_VOLD, S_VNEW, S_VW, S_P, S_MC = 0, 1, 2, 3, 4, 5, 6, 7
 
 # face arrays produced by face_velocities (last axis of `faces`)
-FA_RHO_U, FA_USTAR, FA_UOLD, FA_UW, FA_RHO_V, FA_VSTAR, FA_VOLD, FA_VW = range(8)
-N_FACE_FIELDS = 8
+# (FA_HELD: 1 where the cell at that node is held at the light phase's pressure; set by
+# the pressure band, never by face_velocities)
+FA_RHO_U, FA_USTAR, FA_UOLD, FA_UW, FA_RHO_V, FA_VSTAR, FA_VOLD, FA_VW, FA_HELD = range(9)
+N_FACE_FIELDS = 9
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -241,13 +248,20 @@ def assemble(
     rho0: float,
     bkind: np.ndarray,
     obstacles: np.ndarray,
+    banded: bool,
+    eps_rho: float,
+    ref: float,
+    gx: float,
+    gy: float,
     values: np.ndarray,
     rhs: np.ndarray,
 ) -> None:
     """Matrix values (CSR order S, W, C, E, N over existing neighbours) and right-hand side.
 
     Rows are the owned cells `[ci0, ci1) x [cj0, cj1)` in row-major order (j outer),
-    matching `pressure.csr_pattern`. Units: values dimensionless, rhs Pa.
+    matching `pressure.csr_pattern`. Units: values dimensionless, rhs Pa. banded: read
+    FA_HELD (also on the ring of cells around the rows) and hold those cells at
+    `eps_rho (ref + gx x + gy y)` (Pa; eps_rho kg/m^3, ref m^2/s^2, g m/s^2).
     """
     pos = 0
     row = 0
@@ -272,17 +286,40 @@ def assemble(
                     ks = 0.0
                 if v_face_solid(i, j + 1, obstacles):
                     kn = 0.0
+            held = banded and faces[jl, il, FA_HELD] > 0.5
+            if held:
+                # p_c = p_h: a row with its diagonal only (the solve drops it)
+                kw = ke = ks = kn = 0.0
+            # the matrix entry of each neighbour: -k, or 0 for a held neighbour, whose
+            # k_f p_h moves to the right-hand side (the zero stays in the pattern)
+            ow, oe, os_, on = kw, ke, ks, kn
+            shift = 0.0  # Pa
+            if banded and not held:
+                xc = (i + 0.5) * h
+                yc = (j + 0.5) * h
+                if i > 0 and faces[jl, il - 1, FA_HELD] > 0.5:
+                    shift += kw * eps_rho * (ref + gx * (xc - h) + gy * yc)
+                    ow = 0.0
+                if i < nxc - 1 and faces[jl, il + 1, FA_HELD] > 0.5:
+                    shift += ke * eps_rho * (ref + gx * (xc + h) + gy * yc)
+                    oe = 0.0
+                if j > 0 and faces[jl - 1, il, FA_HELD] > 0.5:
+                    shift += ks * eps_rho * (ref + gx * xc + gy * (yc - h))
+                    os_ = 0.0
+                if j < nyc - 1 and faces[jl + 1, il, FA_HELD] > 0.5:
+                    shift += kn * eps_rho * (ref + gx * xc + gy * (yc + h))
+                    on = 0.0
             diag = 0.0
             # south
             if j > 0:
-                values[pos] = -ks
+                values[pos] = -os_
                 pos += 1
                 diag += ks
             elif bkind[2, i] == 0:
                 diag += 2.0 * ks
             # west
             if i > 0:
-                values[pos] = -kw
+                values[pos] = -ow
                 pos += 1
                 diag += kw
             elif bkind[0, j] == 0:
@@ -291,26 +328,33 @@ def assemble(
             pos += 1
             # east
             if i < nxc - 1:
-                values[pos] = -ke
+                values[pos] = -oe
                 pos += 1
                 diag += ke
             elif bkind[1, j] == 0:
                 diag += 2.0 * ke
             # north
             if j < nyc - 1:
-                values[pos] = -kn
+                values[pos] = -on
                 pos += 1
                 diag += kn
             elif bkind[3, i] == 0:
                 diag += 2.0 * kn
-            values[cpos] = 1.0 if solid else diag
-            div = (
-                faces[jl, il + 1, FA_USTAR]
-                - faces[jl, il, FA_USTAR]
-                + faces[jl + 1, il, FA_VSTAR]
-                - faces[jl, il, FA_VSTAR]
-            )
-            rhs[row] = 0.0 if solid else -scale * div
+            if solid:
+                values[cpos] = 1.0
+                rhs[row] = 0.0
+            elif held:
+                values[cpos] = 1.0
+                rhs[row] = eps_rho * (ref + gx * (i + 0.5) * h + gy * (j + 0.5) * h)
+            else:
+                values[cpos] = diag
+                div = (
+                    faces[jl, il + 1, FA_USTAR]
+                    - faces[jl, il, FA_USTAR]
+                    + faces[jl + 1, il, FA_VSTAR]
+                    - faces[jl, il, FA_VSTAR]
+                )
+                rhs[row] = -scale * div + shift
             row += 1
 
 
@@ -334,12 +378,15 @@ def project(
     bkind: np.ndarray,
     bvel: np.ndarray,
     obstacles: np.ndarray,
+    banded: bool,
     state: np.ndarray,
 ) -> None:
     """v_f = v*_f - dt/rho_f (G p)_f on the owned nodes; fill the owned state array.
 
     pres: cell pressures (Pa) on the pressure DMDA's ghosted local array, origin
     (pi0, pj0); state: owned (ny, nx, 8) block for nodes `[ni0, ni1) x [nj0, nj1)`.
+    banded: a face whose cells in the tank are all held (FA_HELD) gets v = 0, the light
+    phase at rest.
     """
     has_obstacles = obstacles.shape[0] > 0
     for j in range(nj0, nj1):
@@ -362,6 +409,9 @@ def project(
                     wall = u_face_solid(i, j, obstacles)
                 if wall:
                     unew = u_wall
+                elif (banded and (i == 0 or faces[jl, il - 1, FA_HELD] > 0.5)
+                      and (i == nxc or faces[jl, il, FA_HELD] > 0.5)):
+                    unew = 0.0
                 else:
                     if i == 0:
                         grad = pres[j - pj0, i - pi0] / (0.5 * h)
@@ -392,6 +442,9 @@ def project(
                     wall = v_face_solid(i, j, obstacles)
                 if wall:
                     vnew = v_wall
+                elif (banded and (j == 0 or faces[jl - 1, il, FA_HELD] > 0.5)
+                      and (j == nyc or faces[jl, il, FA_HELD] > 0.5)):
+                    vnew = 0.0
                 else:
                     if j == 0:
                         grad = pres[j - pj0, i - pi0] / (0.5 * h)

@@ -1,0 +1,126 @@
+"""The pressure band: the cells the pressure solve treats as unknowns, near the mass.
+
+The paper solves the pressure Poisson problem in every cell of the tank: the light
+phase (the faces without particle mass, at the density floor) needs no free-surface
+detection. In an open tank most cells are light phase far from any mass (87% of the
+paper's dam break), and their pressure is, to the solver tolerance, the light phase's
+hydrostatic pressure. With `method.pressure_band = d > 0` (docs/method.md, "Pressure
+band") the cells farther than d cells (Chebyshev distance) from every cell with mass
+hold that pressure, `eps rho0 (ref + g.x)` (zero at the highest open boundary point),
+and the face velocities between two of them are 0: a light phase at rest. The solve
+(pressure.py) then has only the band's cells as unknowns.
+
+The band is rebuilt only when the mass comes within 2 cells of its edge: at a build,
+the cells with mass are dilated by d (the band) and by d - 2 (its core), and the next
+build happens when a cell outside the core has mass. So a cell with mass is always at
+least 3 cells from a held cell, beyond every uGIMP support (1.5 cells at one particle
+per cell). Between builds the solve's sub-matrix keeps its pattern, so GAMG reuses its
+set-up. The rebuild test depends only on the masses: a run is deterministic, and a
+build forced at each fresh preconditioner set-up (every ALIGN_STEPS steps) makes a
+restart continue like the run it comes from.
+
+This module owns the band's communication: a global OR per step (whether to rebuild)
+and, at a build, one ghost fill of the mass flags on a cell DMDA of stencil width d + 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from gimp_par.grid import Box, Grid
+from gimp_par.kernels import band as kband
+from gimp_par.kernels.gimp import F_MC
+
+# a cell with mass stays at least this many cells from a held cell, minus 1
+MARGIN = 2
+
+
+class PressureBand:
+    """Which cells of `grid` are held at the light phase's pressure (1) or solved (0)."""
+
+    def __init__(self, grid: Grid, width: int) -> None:
+        if width < MARGIN:
+            raise ValueError(f"method.pressure_band = {width}: must be 0 or >= {MARGIN}")
+        lx, ly = (np.diff(r) for r in (grid.cell_ranges_x, grid.cell_ranges_y))
+        if min(lx.min(), ly.min()) < width + 1:
+            raise ValueError(
+                f"method.pressure_band = {width} needs at least {width + 1} cells per rank "
+                f"in each direction; got ownership ranges x={lx.tolist()} y={ly.tolist()}: "
+                "use fewer ranks or a narrower band")
+        self.grid = grid
+        self.width = width
+        self.da = PETSc.DMDA().create(
+            dim=2, dof=1, sizes=(grid.nxc, grid.nyc), proc_sizes=grid.proc_sizes,
+            ownership_ranges=grid.ownership, stencil_type=PETSc.DMDA.StencilType.BOX,
+            stencil_width=width + 1, comm=grid.cda.getComm())
+        (i0, i1), (j0, j1) = self.da.getGhostRanges()
+        self.ghost = Box(i0, i1, j0, j1)
+        self._global = self.da.createGlobalVec()
+        self._local = self.da.createLocalVec()
+        oc = grid.owned_cells
+        self._mass = np.zeros(oc.shape, np.uint8)
+        self.core = np.zeros(oc.shape, np.uint8)
+        shape = self.ghost.shape
+        self._flags = np.zeros(shape, np.uint8)
+        self._tmp = np.zeros(shape, np.uint8)
+        self._active = np.zeros(shape, np.uint8)
+        self._core_ghost = np.zeros(shape, np.uint8)
+        self.builds = 0
+        self.built = False
+
+    def _mark_mass(self, acc: np.ndarray) -> None:
+        """This rank's owned cells with particle mass (or next to an inflow) into `_mass`."""
+        g = self.grid
+        oc = g.owned_cells
+        gi0, gj0 = g.origin
+        mc = acc[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, F_MC]
+        np.greater(mc, 0.0, out=self._mass, casting="unsafe")
+        moving = np.nonzero((g.bkind[:, :max(g.nxc, g.nyc)] == 1)
+                            & (g.bvel[:, :max(g.nxc, g.nyc)] != 0.0))
+        for side, k in zip(*moving, strict=True):
+            i, j = {0: (0, k), 1: (g.nxc - 1, k), 2: (k, 0), 3: (k, g.nyc - 1)}[int(side)]
+            if oc.i0 <= i < oc.i1 and oc.j0 <= j < oc.j1:
+                self._mass[j - oc.j0, i - oc.i0] = 1
+
+    def update(self, acc: np.ndarray, force: bool) -> bool:
+        """Rebuild the band if the mass left its core, or if `force` (collective; every
+        rank passes the same `force`). acc: the summed P2G fields on the grid's ghosted
+        node array. Returns True when the band was rebuilt."""
+        self._mark_mass(acc)
+        if self.built and not force:
+            leaving = kband.any_outside(self._mass, self.core)
+            comm = self.grid.comm
+            if comm.Get_size() > 1:
+                leaving = comm.allreduce(leaving, op=MPI.LOR)
+            if not leaving:
+                return False
+        self._build()
+        return True
+
+    def _build(self) -> None:
+        self._global.getArray()[:] = self._mass.ravel()
+        self.da.globalToLocal(self._global, self._local, addv=PETSc.InsertMode.INSERT_VALUES)
+        self._flags[...] = self._local.getArray(readonly=True).reshape(self.ghost.shape) > 0.5
+        kband.dilate(self._flags, self.width, self._tmp, self._active)
+        kband.dilate(self._flags, self.width - MARGIN, self._tmp, self._core_ghost)
+        oc, gb = self.grid.owned_cells, self.ghost
+        self.core[...] = self._core_ghost[oc.j0 - gb.j0:oc.j1 - gb.j0,
+                                          oc.i0 - gb.i0:oc.i1 - gb.i0]
+        self.builds += 1
+        self.built = True
+
+    def held(self, box: Box) -> np.ndarray:
+        """1 where a cell of `box` (inside the tank, within d + 1 cells of the owned ones)
+        is held at the light phase's pressure, 0 where it is solved (a new uint8 array)."""
+        gb = self.ghost
+        if box.i0 < gb.i0 or box.i1 > gb.i1 or box.j0 < gb.j0 or box.j1 > gb.j1:
+            raise AssertionError(f"{box} is outside the band's ghosted cells {gb}")
+        act = self._active[box.j0 - gb.j0:box.j1 - gb.j0, box.i0 - gb.i0:box.i1 - gb.i0]
+        return 1 - act
+
+    def destroy(self) -> None:
+        """Free the PETSc objects (collective)."""
+        for obj in (self._global, self._local, self.da):
+            obj.destroy()

@@ -1,0 +1,172 @@
+"""The pressure band (method.pressure_band, gimp_par/band.py): kernels, the re-deal of its
+rows, the solve against the whole-tank solve, its invariant, and the case checks.
+
+In process, at any rank count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from helpers import ROOT
+from mpi4py import MPI
+
+from gimp_par.balance import even_deal
+from gimp_par.case import load_case, parse_case
+from gimp_par.errors import CaseError
+from gimp_par.grid import N_STATE_FIELDS
+from gimp_par.kernels import band as kband
+from gimp_par.kernels.gimp import F_MC
+from gimp_par.pressure import PressureSolver
+from gimp_par.simulation import Simulation
+from gimp_par.step import light_phase_reference
+
+# the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell)
+COARSE_BAND = ["grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3",
+               "method.pressure_band=3"]
+
+
+def _dilate_brute(mask: np.ndarray, d: int) -> np.ndarray:
+    ny, nx = mask.shape
+    out = np.zeros_like(mask)
+    for j in range(ny):
+        for i in range(nx):
+            out[j, i] = mask[max(j - d, 0):j + d + 1, max(i - d, 0):i + d + 1].any()
+    return out
+
+
+@pytest.mark.parametrize("d", [0, 1, 2, 5, 40])
+def test_dilate_matches_the_definition(d: int) -> None:
+    rng = np.random.default_rng(7 + d)
+    for shape, density in (((13, 17), 0.05), ((1, 9), 0.2), ((30, 4), 0.01)):
+        mask = (rng.random(shape) < density).astype(np.uint8)
+        out, tmp = np.zeros_like(mask), np.zeros_like(mask)
+        kband.dilate(mask, d, tmp, out)
+        assert np.array_equal(out, _dilate_brute(mask, d)), (shape, d)
+    core = np.zeros((4, 4), np.uint8)
+    core[1:3, 1:3] = 1
+    inside, outside = core.copy(), core.copy()
+    outside[0, 0] = 1
+    assert not kband.any_outside(inside, core)
+    assert kband.any_outside(outside, core)
+
+
+def test_even_deal_keeps_the_order_and_balances(comm: MPI.Comm) -> None:
+    size, me = comm.Get_size(), comm.Get_rank()
+    # all items on the first rank, then a lopsided spread
+    for counts in ([11] + [0] * (size - 1), [3 * (r + 1) ** 2 for r in range(size)]):
+        start = sum(counts[:me])
+        mine = np.arange(start, start + counts[me], dtype=np.int32) * 2
+        got = even_deal(comm, mine)
+        allgot = np.concatenate(comm.allgather(got))
+        assert np.array_equal(allgot, 2 * np.arange(sum(counts)))
+        sizes = comm.allgather(got.size)
+        assert max(sizes) - min(sizes) <= 1, sizes
+
+
+def _advance(sim: Simulation, steps: int) -> float:
+    dt = 0.0
+    for _ in range(steps):
+        dt = sim.choose_dt()
+        res = sim.stepper.step(dt)
+        sim.loop.t += dt
+        sim.loop.step += 1
+        sim.check_health(res.lost, res.out_of_array, res.removed)
+    return dt
+
+
+def _global(comm: MPI.Comm, box, values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The whole-tank array (ny, nx) from each rank's `values` on its `box`."""
+    out = np.zeros(shape, values.dtype)
+    for b, v in comm.allgather((box, np.ascontiguousarray(values))):
+        out[b.j0:b.j1, b.i0:b.i1] = v
+    return out
+
+
+def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
+    """On the state of the coarse dam break at 0.1 s (run without a band), the band's
+    pressure in the cells with mass is the whole-tank solve's within 0.1% of the largest
+    pressure (measured: 0.05% on the paper's 160 x 160 grid); the held cells carry the
+    light phase's hydrostatic pressure; the matrix is symmetric."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_BAND[:-1], "method.pressure_band=0"])
+    sim = Simulation(case, comm)
+    dt = 0.0
+    while sim.loop.t < 0.1:
+        dt = _advance(sim, 1)
+    st, g = sim.stepper, sim.grid
+    acc, _ = st.transfer_to_grid()
+    prev = g.local_view(g.state_local, N_STATE_FIELDS)
+    even = case.parallel.load_balance == "particles"
+    eps_rho = case.method.air_density_ratio * case.fluid.density
+    ref = light_phase_reference(g, sim.physics.gravity)
+    banded = PressureSolver(g, sim.physics.rho0, even_split=even, band=3,
+                            light=(eps_rho, ref, *sim.physics.gravity))
+    full = st.solver
+    for solver in (banded, full):
+        solver.update_band(acc)
+        solver.compute_faces(acc, prev, dt, sim.physics.gravity, st.air_mass, 0.0, st.noslip)
+        solver.assemble(dt)
+        solver.solve()
+    assert banded.A.isSymmetric(1e-12)
+    shape = (g.nyc, g.nxc)
+    sb = banded.owned_cells
+    p_band = _global(comm, sb, banded.x.getArray(readonly=True).reshape(sb.shape), shape)
+    p_full = _global(comm, sb, full.x.getArray(readonly=True).reshape(sb.shape), shape)
+    oc, (gi0, gj0) = g.owned_cells, g.origin
+    mass = _global(comm, oc, acc[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, F_MC] > 0.0,
+                   shape)
+    held = _global(comm, oc, banded.band.held(oc), shape).astype(bool)
+    scale = float(np.abs(p_full).max())
+    worst = float(np.abs(p_band - p_full)[mass].max())
+    print(f"band vs whole tank: {worst / scale:.2e} of the largest pressure; "
+          f"{held.sum()} of {held.size} cells held")
+    assert worst <= 1e-3 * scale
+    # held cells: p = eps rho0 (ref + g.x); they are most of the tank, and none has mass
+    yc = (np.arange(g.nyc) + 0.5) * g.h
+    p_h = np.broadcast_to((eps_rho * (ref - 9.8 * yc))[:, None], shape)
+    assert np.allclose(p_band[held], p_h[held], rtol=1e-12, atol=0.0)
+    assert held.sum() > 0.5 * held.size and not (held & mass).any()
+    banded.destroy()
+    sim.destroy()
+
+
+def test_mass_never_comes_near_a_held_cell(comm: MPI.Comm) -> None:
+    """Over the coarse dam break to 0.3 s (impact on the far wall and run-up included),
+    every cell with mass stays at least 3 cells from every held cell, and the band is
+    rebuilt on far fewer steps than it is used."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_BAND)
+    sim = Simulation(case, comm)
+    band = sim.solver.band
+    steps = 0
+    while sim.loop.t < 0.3:
+        _advance(sim, 1)
+        steps += 1
+        gb, oc = band.ghost, sim.grid.owned_cells
+        held = (1 - band._active).astype(np.uint8)
+        near_held, tmp = np.zeros_like(held), np.zeros_like(held)
+        kband.dilate(held, 2, tmp, near_held)
+        owned_near = near_held[oc.j0 - gb.j0:oc.j1 - gb.j0, oc.i0 - gb.i0:oc.i1 - gb.i0]
+        acc = sim.grid.local_view(sim.grid.p2g_local, 5)
+        gi0, gj0 = sim.grid.origin
+        mass = acc[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, F_MC] > 0.0
+        assert not (mass & (owned_near > 0)).any(), sim.loop.step
+    builds = band.builds
+    print(f"{steps} steps, {builds} band builds")
+    assert builds <= steps // 2
+    sim.destroy()
+
+
+def test_band_needs_an_open_tank_and_a_valid_width() -> None:
+    closed = (ROOT / "cases/hydrostatic.toml").read_text().replace('top = "open"',
+                                                                   'top = "free-slip"')
+    with pytest.raises(CaseError, match="method.pressure_band"):
+        parse_case(closed, overrides=["method.pressure_band=4"])
+    parse_case(closed, overrides=["method.pressure_band=0"])
+    for bad in (1, -2, 65):
+        with pytest.raises(CaseError, match=r"method.pressure_band = .*0 or an integer"):
+            load_case(ROOT / "cases/dam_break.toml", [f"method.pressure_band={bad}"])
+    assert math.isclose(load_case(ROOT / "cases/dam_break.toml",
+                                  ["method.pressure_band=4"]).method.pressure_band, 4)
