@@ -121,8 +121,12 @@ def _energies(sim: Any) -> tuple[float, float]:
     return float(ke + pe), float(ke)
 
 
-def _advance(sim: Any, steps: int, its: list[int]) -> int:
-    """Simulation.run's per-step work without handlers; returns the steps taken. Collective."""
+def _advance(sim: Any, steps: int, its: list[int],
+             solved: list[tuple[int, bool]] | None = None) -> int:
+    """Simulation.run's per-step work without handlers; returns the steps taken. Collective.
+
+    Appends each step's KSP iterations to `its` and, if given, (unknowns solved, whether
+    the pressure band was rebuilt) to `solved`."""
     lp, end = sim.loop, sim.case.time.end
     taken = 0
     for _ in range(steps):
@@ -132,6 +136,8 @@ def _advance(sim: Any, steps: int, its: list[int]) -> int:
         if sim.timeseries_due(lp.t):  # the row is not written, but its cost is paid
             sim.advance_timeseries_clock()
         its.append(int(res.solve.iterations))
+        if solved is not None:
+            solved.append((int(res.solve.unknowns), bool(res.solve.rebuilt)))
         taken += 1
     return taken
 
@@ -173,9 +179,10 @@ def run_benchmark(
         n0 = comm.allreduce(sim.parts.n, op=MPI.SUM)
         clock.reset()
         its: list[int] = []
+        solved: list[tuple[int, bool]] = []
         comm.Barrier()
         t0 = time.perf_counter()
-        done = _advance(sim, steps, its)
+        done = _advance(sim, steps, its, solved)
         wall_local = time.perf_counter() - t0
         events = clock.since_reset()
         n1 = comm.allreduce(sim.parts.n, op=MPI.SUM)
@@ -249,6 +256,15 @@ def run_benchmark(
                 "min": int(its_arr.min()),
                 "per_step": [int(i) for i in its],
             },
+            "pressure_unknowns": {
+                "band_cells": case.method.pressure_band,
+                "mean": float(np.mean([u for u, _ in solved])) if solved else 0.0,
+                "of_cells": case.nx_cells * case.ny_cells,
+                "band_builds": sum(b for _, b in solved),
+                "note": "rows the KSP solved per step (all cells without a pressure band); "
+                "band_builds = steps that rebuilt the band, its sub-matrix and a fresh "
+                "preconditioner",
+            },
             "energy": {
                 "start_j_per_m": energy0,
                 "end_j_per_m": energy1,
@@ -308,6 +324,11 @@ def format_table(r: dict[str, Any]) -> str:
         f"KSP iterations mean {k['mean']:.1f} max {k['max']}; "
         f"PCSetUp calls {sp['pc_setup_count']}; {r['steps_per_second']:.2f} steps/s"
     )
+    u = r.get("pressure_unknowns")
+    if u is not None and u["band_cells"]:
+        lines.append(f"pressure band {u['band_cells']} cells: {u['mean']:.0f} of "
+                     f"{u['of_cells']} cells solved on average, {u['band_builds']} builds "
+                     f"in {r['steps']} steps")
     lines.append(
         f"peak RSS max {m['peak_rss_mib_max']:.1f} MiB/rank (per rank "
         + ", ".join(f"{x:.1f}" for x in m["peak_rss_mib_per_rank"])

@@ -96,6 +96,22 @@ def test_run_benchmark_is_collective_and_consistent(comm: MPI.Comm) -> None:
     assert set(bench.PHASES) <= set(r["phases"])
 
 
+def test_band_counts_its_unknowns_and_builds(comm: MPI.Comm) -> None:
+    """With a pressure band the benchmark reports the rows solved and the band's builds;
+    without one every cell is solved."""
+    plain = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE[1::2])
+    r = bench.run_benchmark(plain, comm, steps=3, warmup=1)
+    assert r["pressure_unknowns"]["mean"] == 40 * 40 and r["pressure_unknowns"]["band_cells"] == 0
+    banded = load_case(ROOT / "cases/dam_break_cfl.toml",
+                       [*COARSE[1::2], "method.pressure_band=3"])
+    r = bench.run_benchmark(banded, comm, steps=60, warmup=1)
+    u = r["pressure_unknowns"]
+    print(f"band 3: {u['mean']:.0f} of {u['of_cells']} cells, {u['band_builds']} builds")
+    assert 200 < u["mean"] < 0.5 * 40 * 40  # the water's 200 cells and a ring around them
+    assert 1 <= u["band_builds"] < 30  # one forced at step 50, others as the water moves
+    assert "pressure band 3 cells" in bench.format_table(r)
+
+
 @pytest.mark.parametrize(
     "argv",
     [

@@ -114,12 +114,15 @@ def test_run_writes_output_and_is_deterministic(tmp_path: Path) -> None:
     assert "leaves out: viscosity" in ra.stderr
 
 
-def test_one_and_two_ranks_agree(tmp_path: Path) -> None:
-    """The coarse dam break on 1 and 2 ranks: same front and height within solver tolerance."""
+@pytest.mark.parametrize("band", [0, 3])
+def test_one_and_two_ranks_agree(tmp_path: Path, band: int) -> None:
+    """The coarse dam break on 1 and 2 ranks: same front and height within solver
+    tolerance, with the whole tank solved and with a pressure band."""
     one, two = tmp_path / "one", tmp_path / "two"
-    r1 = run(["cases/dam_break_cfl.toml", "--out", str(one), *COARSE], nranks=1)
+    extra = [*COARSE, "--set", f"method.pressure_band={band}"]
+    r1 = run(["cases/dam_break_cfl.toml", "--out", str(one), *extra], nranks=1)
     assert r1.returncode == 0, r1.stderr
-    r2 = run(["cases/dam_break_cfl.toml", "--out", str(two), *COARSE], nranks=2)
+    r2 = run(["cases/dam_break_cfl.toml", "--out", str(two), *extra], nranks=2)
     assert r2.returncode == 0, r2.stderr
     s1, s2 = read_rows(one / "timeseries.csv"), read_rows(two / "timeseries.csv")
     assert len(s1) == len(s2)

@@ -194,3 +194,29 @@ def test_restart_with_inflow_and_outflow_is_bit_identical(tmp_path: Path) -> Non
     assert a["gid"].max() >= 480  # inflowed ids follow the 480 initial ones (0..479)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+
+
+@pytest.mark.parametrize("scene", ["dam_break", "through"])
+def test_restart_with_a_pressure_band_is_bit_identical(tmp_path: Path, scene: str) -> None:
+    """The band is rebuilt with each fresh preconditioner set-up (every 50 steps, where
+    checkpoints fall), so a restart from the first checkpoint continues bit for bit; the
+    channel also seeds the band at its inflow."""
+    band = ["--set", "method.pressure_band=3"]
+    if scene == "through":
+        case = tmp_path / "through.toml"
+        case.write_text(THROUGH)
+        args = [str(case), "--quiet", "--set", "time.end=0.3", "--set", "output.interval=0.1",
+                "--set", "output.checkpoint_interval=0.1", *band]
+    else:
+        args = [*CASE, "--set", "time.end=0.25", *band]
+    ref, out = tmp_path / "ref", tmp_path / "run"
+    res = run([*args, "--out", str(ref)])
+    assert res.returncode == 0, res.stderr
+    shutil.copytree(ref, out)
+    first = sorted((out / "checkpoints").glob("ckpt_*.h5"))[0]
+    res = run(["--restart", str(first), "--quiet"])
+    assert res.returncode == 0, res.stderr
+    assert rows_without_wall_time(out) == rows_without_wall_time(ref)
+    a, b = final_particles(ref), final_particles(out)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k

@@ -213,13 +213,16 @@ def test_closed_full_tank_gauge(comm: MPI.Comm) -> None:
     sim.destroy()
 
 
-def test_fast_dam_break_follows_martin_and_moyce(comm: MPI.Comm) -> None:
+@pytest.mark.parametrize("band", [0, 4])
+def test_fast_dam_break_follows_martin_and_moyce(comm: MPI.Comm, band: int) -> None:
     """cases/dam_break_fast.toml (the paper's 3200 particles, 4 x 4 per cell, CFL 1) to
     t = 0.3 s: the shifted front is within 5% of Martin & Moyce on average over the points
     in range and within 10% at each (measured over the whole comparison of the 2 s run:
-    2.0% mean, docs/performance.md)."""
+    2.0% mean, docs/performance.md), with the whole tank solved and with a pressure band
+    (1.96%)."""
     sim, rows = run_case(comm, "cases/dam_break_fast.toml",
-                         ["time.end=0.3", "output.timeseries_interval=0.0025"])
+                         ["time.end=0.3", "output.timeseries_interval=0.0025",
+                          f"method.pressure_band={band}"])
     a, g = 0.146, 9.8
     t = np.array([r["time"] for r in rows])
     z = np.array([r["front"] for r in rows]) / a
@@ -231,7 +234,7 @@ def test_fast_dam_break_follows_martin_and_moyce(comm: MPI.Comm) -> None:
         z_sim = np.interp(t_ref - 0.175, T, z)
         errors.append(abs(z_sim - z_ref) / z_ref)
         assert errors[-1] <= 0.10, (t_ref, z_sim, z_ref)
-    print(f"fast dam break: front errors {np.round(errors, 4).tolist()}")
+    print(f"fast dam break, band {band}: front errors {np.round(errors, 4).tolist()}")
     assert np.mean(errors) <= 0.05, errors
     assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-13)
     sim.destroy()
