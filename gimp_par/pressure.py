@@ -168,6 +168,7 @@ class PressureSolver:
         # vectors (built by _build_block), and the owned rows that are held
         self._block: dict[str, PETSc.Object] = {}
         self._held_rows = np.zeros(0, np.int64)
+        self._assembled_faces: tuple[np.ndarray, int, int] | None = None
         self._band_changed = False
         self.ksp = self._new_ksp(self.A) if self.band is None else None
 
@@ -372,6 +373,11 @@ class PressureSolver:
             blk = self._block
             self.A.createSubMatrix(blk["is"], blk["is"], submat=blk["A"])
         blk = self._block
+        if self._held_rows.size:
+            x, b = self.x.getArray(), self.b.getArray(readonly=True)
+            x[self._held_rows] = b[self._held_rows]  # identity rows: p = p_h
+        if blk["A"].getSize()[0] == 0:  # no mass anywhere: every cell is held
+            return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL), unknowns=0)
         sc = blk["scatter"]
         sc.scatter(self.b, blk["b"], addv=PETSc.InsertMode.INSERT_VALUES)
         sc.scatter(self.x, blk["x"], addv=PETSc.InsertMode.INSERT_VALUES)
@@ -379,9 +385,6 @@ class PressureSolver:
         self.ksp.solve(blk["b"], blk["x"])
         sc.scatter(blk["x"], self.x, addv=PETSc.InsertMode.INSERT_VALUES,
                    mode=PETSc.ScatterMode.REVERSE)
-        if self._held_rows.size:
-            x, b = self.x.getArray(), self.b.getArray(readonly=True)
-            x[self._held_rows] = b[self._held_rows]  # identity rows: p = p_h
         return SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
                           int(self.ksp.getConvergedReason()), unknowns=blk["A"].getSize()[0])
 

@@ -170,3 +170,27 @@ def test_band_needs_an_open_tank_and_a_valid_width() -> None:
             load_case(ROOT / "cases/dam_break.toml", [f"method.pressure_band={bad}"])
     assert math.isclose(load_case(ROOT / "cases/dam_break.toml",
                                   ["method.pressure_band=4"]).method.pressure_band, 4)
+
+
+def test_a_tank_without_mass_holds_every_cell(comm: MPI.Comm) -> None:
+    """With no particle mass anywhere the band is empty: every cell takes the light
+    phase's pressure and the solve has no unknowns (no KSP call on an empty matrix)."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_BAND)
+    sim = Simulation(case, comm)
+    st, g = sim.stepper, sim.grid
+    acc, _ = st.transfer_to_grid()
+    acc[...] = 0.0
+    prev = g.local_view(g.state_local, N_STATE_FIELDS)
+    solver = st.solver
+    solver.update_band(acc)
+    solver.compute_faces(acc, prev, 1e-3, sim.physics.gravity, st.air_mass, 0.0, st.noslip)
+    solver.assemble(1e-3)
+    stats = solver.solve()
+    assert stats.unknowns == 0 and stats.iterations == 0 and stats.reason > 0
+    sb = solver.owned_cells
+    eps_rho = case.method.air_density_ratio * case.fluid.density
+    ref = light_phase_reference(g, sim.physics.gravity)
+    yc = (np.arange(sb.j0, sb.j1) + 0.5) * g.h
+    p = solver.x.getArray(readonly=True).reshape(sb.shape)
+    assert np.allclose(p, (eps_rho * (ref - 9.8 * yc))[:, None], rtol=1e-12, atol=0.0)
+    sim.destroy()
