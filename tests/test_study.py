@@ -214,6 +214,9 @@ def test_the_shipped_study_files_are_valid() -> None:
     assert len(db.runs) == 39 and db.dam_break
     smoke = load_study(ROOT / "studies" / "smoke.toml")
     assert len(smoke.runs) == 2
+    band = load_study(ROOT / "studies" / "pressure_band.toml")
+    assert len(band.runs) == 9 and band.dam_break
+    assert sum("method.pressure_band=0" in r.overrides for r in band.runs) == 3
 
 
 # -- end to end -------------------------------------------------------------------------
