@@ -6,7 +6,9 @@ particle phases (the dam break's water starts in a quarter of the tank). The pha
 are bulk-synchronous (the node-field phases wait for the rank with most cells, SPH for
 the one with most particles), so `choose_ownership` cuts the column and row ranges at
 equal shares of the weights `1 + lam * particles` for a range of `lam` and keeps the
-split of least predicted `max(cells) + particle_cost * max(particles)`. The pressure
+split of least predicted `max(cells) + particle_cost * max(particles)`, on PETSc's process
+grid or on another of no longer cuts (`process_grids`: on 2 ranks of a square tank both
+1 x 2 and 2 x 1, so water spread along the floor is split by columns). The pressure
 solve keeps the even split of its own DMDA (pressure.py). The choice depends only on
 the particle positions and the present split, so a run (and its restart) is
 deterministic.
@@ -69,6 +71,25 @@ def split_cost(cells: np.ndarray, particles: np.ndarray, particle_cost: float) -
     return float(cells.max()) + particle_cost * float(particles.max())
 
 
+def process_grids(size: int, nxc: int, nyc: int, reference: tuple[int, int],
+                  min_width: int) -> list[tuple[int, int]]:
+    """The process grids `px x py = size` a split may use: `reference` (PETSc's choice)
+    and every other whose ranges can be `min_width` cells wide and whose cuts are no
+    longer in total than the reference's, `(px - 1) nyc + (py - 1) nxc` cells, so the
+    halo traffic does not grow. On 2 ranks of a square tank: 1 x 2 and 2 x 1 (a dam
+    break's water spreads along the floor: columns balance it, rows cannot)."""
+    def cut(px: int, py: int) -> int:
+        return (px - 1) * nyc + (py - 1) * nxc
+
+    grids = [tuple(reference)]
+    for px in range(1, size + 1):
+        py = size // px
+        if (px * py == size and (px, py) != tuple(reference) and nxc >= px * min_width
+                and nyc >= py * min_width and cut(px, py) <= cut(*reference)):
+            grids.append((px, py))
+    return grids
+
+
 def choose_ownership(
     comm: MPI.Comm,
     x: np.ndarray,
@@ -76,18 +97,19 @@ def choose_ownership(
     h: float,
     nxc: int,
     nyc: int,
-    proc_sizes: tuple[int, int],
+    proc_sizes: tuple[int, int] | list[tuple[int, int]],
     min_width: int,
     particle_cost: float,
     current: tuple[list[int], list[int]],
 ) -> tuple[tuple[list[int], list[int]], float, float]:
     """The split of the least predicted cost (`split_cost`) among cuts of the column
-    and row weights `1 + lam * particles` for the blends LAMBDAS, and the present split.
-    Returns (split, its cost, the present split's cost); the present split is kept
-    unless another is HYSTERESIS cheaper. Collective (two small all-reduces);
-    deterministic given the particle positions and the present split."""
-    px, py = proc_sizes
-    size = px * py
+    and row weights `1 + lam * particles` for the blends LAMBDAS, on each process grid
+    of `proc_sizes` (one `(px, py)` or a list, e.g. from `process_grids`), and the
+    present split. Returns (split, its cost, the present split's cost); the present
+    split is kept unless another is HYSTERESIS cheaper. Collective (two small
+    all-reduces); deterministic given the particle positions and the present split."""
+    grids = [proc_sizes] if isinstance(proc_sizes, tuple) else list(proc_sizes)
+    size = grids[0][0] * grids[0][1]
     ci = np.clip(np.floor(x / h).astype(np.int64), 0, nxc - 1)
     cj = np.clip(np.floor(y / h).astype(np.int64), 0, nyc - 1)
     hist = np.concatenate([np.bincount(ci, minlength=nxc), np.bincount(cj, minlength=nyc)])
@@ -95,17 +117,18 @@ def choose_ownership(
     comm.Allreduce(MPI.IN_PLACE, hist, op=MPI.SUM)
     col_p, row_p = hist[:nxc], hist[nxc:]
     splits = [(list(current[0]), list(current[1]))]
-    for lam in LAMBDAS:
-        cand = (balanced_ranges(nyc + lam * col_p, px, min_width),
-                balanced_ranges(nxc + lam * row_p, py, min_width))
-        if cand not in splits:
-            splits.append(cand)
+    for px, py in grids:
+        for lam in LAMBDAS:
+            cand = (balanced_ranges(nyc + lam * col_p, px, min_width),
+                    balanced_ranges(nxc + lam * row_p, py, min_width))
+            if cand not in splits:
+                splits.append(cand)
     # particles per rank box of every candidate split
     counts = np.zeros((len(splits), size))
     for k, (lx, ly) in enumerate(splits):
         ri = np.searchsorted(np.cumsum(lx), ci, side="right")
         rj = np.searchsorted(np.cumsum(ly), cj, side="right")
-        counts[k] = np.bincount(ri + px * rj, minlength=size)
+        counts[k] = np.bincount(ri + len(lx) * rj, minlength=size)
     comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
     costs = []
     for k, (lx, ly) in enumerate(splits):

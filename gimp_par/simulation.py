@@ -100,6 +100,7 @@ class Simulation:
         self.boundary = Boundary(case.nx_cells, case.ny_cells, h, self._wall_flags,
                                  case.ports, s, seeded_id_count(blocks, s))
         self.grid = self._make_grid(None)
+        self._petsc_procs = self.grid.proc_sizes  # PETSc's process grid for this tank
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
         push_options(case.pressure.petsc_options)
         rho0 = case.fluid.density
@@ -166,9 +167,13 @@ class Simulation:
         if self.comm.Get_size() == 1 or self.case.parallel.load_balance != "particles":
             return False
         g, p = self.grid, self.parts
+        min_width = max(g.ghost_width, self.case.method.pressure_band + 1)
+        # the present process grid first, then the others of no longer cuts than PETSc's
+        grids = [g.proc_sizes] + [pq for pq in balance.process_grids(
+            self.comm.Get_size(), g.nxc, g.nyc, self._petsc_procs, min_width)
+            if pq != g.proc_sizes]
         split, _, _ = balance.choose_ownership(
-            self.comm, p.x, p.y, g.h, g.nxc, g.nyc, g.proc_sizes,
-            max(g.ghost_width, self.case.method.pressure_band + 1),
+            self.comm, p.x, p.y, g.h, g.nxc, g.nyc, grids, min_width,
             self.case.parallel.particle_cost, g.ownership)
         return self.relayout(split)
 

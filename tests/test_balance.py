@@ -50,6 +50,31 @@ def test_split_cost_prefers_balanced_particles_only_when_they_dominate() -> None
     assert balance.split_cost(np.array([800, 800]), np.array([4000, 0]), 10.0) == cost0
 
 
+def test_process_grids_keep_the_cuts_no_longer_than_petscs() -> None:
+    assert balance.process_grids(2, 160, 160, (1, 2), 4) == [(1, 2), (2, 1)]
+    assert balance.process_grids(4, 160, 160, (2, 2), 4) == [(2, 2)]  # 1 x 4 cuts more
+    assert balance.process_grids(2, 400, 40, (2, 1), 4) == [(2, 1)]  # a long channel
+    assert balance.process_grids(2, 6, 160, (1, 2), 4) == [(1, 2)]  # too narrow to cut
+
+
+def test_a_layer_on_the_floor_is_split_by_columns() -> None:
+    """Water spread along the floor (the dam break after its collapse): no row cut can
+    share it between 2 ranks, a column cut can; the balancer switches the process grid
+    when another one is offered."""
+    nx = ny = 40
+    rng = np.random.default_rng(2)
+    x = rng.uniform(0.0, 40.0, 4000)
+    y = rng.uniform(0.0, 4.0, 4000)  # the bottom 4 rows
+    rows = ([40], [20, 20])
+    kept, _, _ = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny, (1, 2), 4,
+                                          1.0, rows)
+    assert len(kept[0]) == 1  # rows only: every row cut leaves the water on one rank
+    grids = balance.process_grids(2, nx, ny, (1, 2), 4)
+    best, cost, cost0 = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny, grids,
+                                                 4, 1.0, rows)
+    assert best == ([20, 20], [40]) and cost < 0.8 * cost0
+
+
 def _global_state(sim: Simulation) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Particles by id, the owned grid state and pressure gathered on every rank."""
     comm, g = sim.comm, sim.grid
