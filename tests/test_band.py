@@ -77,6 +77,20 @@ def _advance(sim: Simulation, steps: int) -> float:
     return dt
 
 
+def _light(sim: Simulation) -> tuple[float, float]:
+    """(eps_rho kg/m^3, ref m^2/s^2): the light phase's pressure is eps_rho (ref + g.x)."""
+    case = sim.case
+    eps_rho = case.method.air_density_ratio * case.fluid.density
+    return eps_rho, light_phase_reference(sim.grid, sim.physics.gravity)
+
+
+def _light_pressure(sim: Simulation, j0: int, j1: int) -> np.ndarray:
+    """The light phase's hydrostatic pressure (Pa) of cell rows [j0, j1), as a column."""
+    eps_rho, ref = _light(sim)
+    yc = (np.arange(j0, j1) + 0.5) * sim.grid.h
+    return (eps_rho * (ref - 9.8 * yc))[:, None]
+
+
 def _global(comm: MPI.Comm, box, values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The whole-tank array (ny, nx) from each rank's `values` on its `box`."""
     out = np.zeros(shape, values.dtype)
@@ -100,8 +114,7 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
     acc, _ = st.transfer_to_grid()
     prev = g.local_view(g.state_local, N_STATE_FIELDS)
     even = case.parallel.load_balance == "particles"
-    eps_rho = case.method.air_density_ratio * case.fluid.density
-    ref = light_phase_reference(g, sim.physics.gravity)
+    eps_rho, ref = _light(sim)
     banded = PressureSolver(g, sim.physics.rho0, even_split=even, band=3,
                             light=(eps_rho, ref, *sim.physics.gravity))
     full = st.solver
@@ -125,8 +138,7 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
           f"{held.sum()} of {held.size} cells held")
     assert worst <= 1e-3 * scale
     # held cells: p = eps rho0 (ref + g.x); they are most of the tank, and none has mass
-    yc = (np.arange(g.nyc) + 0.5) * g.h
-    p_h = np.broadcast_to((eps_rho * (ref - 9.8 * yc))[:, None], shape)
+    p_h = np.broadcast_to(_light_pressure(sim, 0, g.nyc), shape)
     assert np.allclose(p_band[held], p_h[held], rtol=1e-12, atol=0.0)
     assert held.sum() > 0.5 * held.size and not (held & mass).any()
     banded.destroy()
@@ -188,9 +200,6 @@ def test_a_tank_without_mass_holds_every_cell(comm: MPI.Comm) -> None:
     stats = solver.solve()
     assert stats.unknowns == 0 and stats.iterations == 0 and stats.reason > 0
     sb = solver.owned_cells
-    eps_rho = case.method.air_density_ratio * case.fluid.density
-    ref = light_phase_reference(g, sim.physics.gravity)
-    yc = (np.arange(sb.j0, sb.j1) + 0.5) * g.h
     p = solver.x.getArray(readonly=True).reshape(sb.shape)
-    assert np.allclose(p, (eps_rho * (ref - 9.8 * yc))[:, None], rtol=1e-12, atol=0.0)
+    assert np.allclose(p, _light_pressure(sim, sb.j0, sb.j1), rtol=1e-12, atol=0.0)
     sim.destroy()

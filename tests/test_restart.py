@@ -176,21 +176,32 @@ def test_a_fault_on_rank_1_ends_the_job_with_its_message(tmp_path: Path) -> None
     assert info["status"] == "aborted" and info["message"].startswith("rank 1:"), info
 
 
-def test_restart_with_inflow_and_outflow_is_bit_identical(tmp_path: Path) -> None:
-    """Inflow layers follow from the simulated time: a restart from the first checkpoint
-    adds the same particles (ids included) and removes the same ones."""
+def _through_args(tmp_path: Path) -> list[str]:
+    """The inflow/outflow channel (helpers.THROUGH) to 0.3 s, a checkpoint every 0.1 s."""
     case = tmp_path / "through.toml"
     case.write_text(THROUGH)
+    return [str(case), "--quiet", "--set", "time.end=0.3", "--set", "output.interval=0.1",
+            "--set", "output.checkpoint_interval=0.1"]
+
+
+def _restart_from_first_checkpoint(tmp_path: Path, args: list[str]):
+    """Run `args` to the end, restart a copy from its first checkpoint; both runs match
+    row for row. Returns the final particles of the run and of the restart."""
     ref, out = tmp_path / "ref", tmp_path / "run"
-    res = run([str(case), "--out", str(ref), "--quiet", "--set", "time.end=0.3",
-               "--set", "output.interval=0.1", "--set", "output.checkpoint_interval=0.1"])
+    res = run([*args, "--out", str(ref)])
     assert res.returncode == 0, res.stderr
     shutil.copytree(ref, out)
     first = sorted((out / "checkpoints").glob("ckpt_*.h5"))[0]
     res = run(["--restart", str(first), "--quiet"])
     assert res.returncode == 0, res.stderr
     assert rows_without_wall_time(out) == rows_without_wall_time(ref)
-    a, b = final_particles(ref), final_particles(out)
+    return final_particles(ref), final_particles(out)
+
+
+def test_restart_with_inflow_and_outflow_is_bit_identical(tmp_path: Path) -> None:
+    """Inflow layers follow from the simulated time: a restart from the first checkpoint
+    adds the same particles (ids included) and removes the same ones."""
+    a, b = _restart_from_first_checkpoint(tmp_path, _through_args(tmp_path))
     assert a["gid"].max() >= 480  # inflowed ids follow the 480 initial ones (0..479)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
@@ -203,20 +214,9 @@ def test_restart_with_a_pressure_band_is_bit_identical(tmp_path: Path, scene: st
     channel also seeds the band at its inflow."""
     band = ["--set", "method.pressure_band=3"]
     if scene == "through":
-        case = tmp_path / "through.toml"
-        case.write_text(THROUGH)
-        args = [str(case), "--quiet", "--set", "time.end=0.3", "--set", "output.interval=0.1",
-                "--set", "output.checkpoint_interval=0.1", *band]
+        args = [*_through_args(tmp_path), *band]
     else:
         args = [*CASE, "--set", "time.end=0.25", *band]
-    ref, out = tmp_path / "ref", tmp_path / "run"
-    res = run([*args, "--out", str(ref)])
-    assert res.returncode == 0, res.stderr
-    shutil.copytree(ref, out)
-    first = sorted((out / "checkpoints").glob("ckpt_*.h5"))[0]
-    res = run(["--restart", str(first), "--quiet"])
-    assert res.returncode == 0, res.stderr
-    assert rows_without_wall_time(out) == rows_without_wall_time(ref)
-    a, b = final_particles(ref), final_particles(out)
+    a, b = _restart_from_first_checkpoint(tmp_path, args)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
