@@ -233,6 +233,7 @@ def run_benchmark(
             "cells": case.nx_cells * case.ny_cells,
             "grid": [case.nx_cells, case.ny_cells],
             "cell_size_m": case.grid.cell_size,
+            "pressure_solver": case.pressure.solver,
             "spacing_m": case.particles.spacing,
             "sim_time_end_s": sim.loop.t,
             "dt_last_s": sim._last_dt if done or warm_done else 0.0,
@@ -247,7 +248,8 @@ def run_benchmark(
                 "ksp_setup_event": per(kspsetup_s),
                 "ksp_solve_event": per(kspsolve_s),
                 "ksp_solve_minus_setup": per(ksp_its_s),
-                "note": "pc_setup = PETSc PCSetUp event (GAMG set-up); ksp_solve_minus_setup"
+                "note": "pc_setup = PETSc PCSetUp event (GAMG set-up, or the factorisation of"
+                " pressure.solver = direct); ksp_solve_minus_setup"
                 " = the 'solve' phase minus PCSetUp on each rank; events are max over ranks",
             },
             "ksp_iterations": {
@@ -314,7 +316,8 @@ def format_table(r: dict[str, Any]) -> str:
     lines += [row(k, v) for k, v in r["phases"].items()]
     lines.append(row("total (phases)", r["phases_total"]))
     sp = r["solve_split"]
-    lines.append(row("  solve: GAMG set-up", sp["pc_setup"]))
+    setup = "GAMG set-up" if r.get("pressure_solver", "gamg") == "gamg" else "factorisation"
+    lines.append(row(f"  solve: {setup}", sp["pc_setup"]))
     lines.append(row("  solve: KSP iterations", sp["ksp_solve_minus_setup"]))
     lines.append(row("health all-reduce", r["other"]["health_allreduce"]))
     lines.append(row("sort", r["other"]["sort"]))

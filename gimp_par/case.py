@@ -257,9 +257,11 @@ class Probe:
 
 @dataclass(frozen=True, slots=True)
 class PressureSpec:
-    """PETSc options `(name, value)` for the pressure KSP, without dash and prefix."""
+    """The pressure KSP: its default option set (`solver`, a key of PRESSURE_SOLVERS) and
+    the case's PETSc options `(name, value)` on top, without dash and prefix."""
 
     petsc_options: tuple[tuple[str, str], ...]
+    solver: str = "gamg"
 
 
 @dataclass(frozen=True, slots=True)
@@ -547,6 +549,17 @@ IDENT_PATTERN = r"[A-Za-z0-9_]+"
 PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
                   ("mg_levels_ksp_type", "richardson"), ("mg_levels_pc_type", "sor"),
                   ("mg_levels_ksp_max_it", "1"))
+# `pressure.solver = "direct"`: a sparse Cholesky factorisation (nested-dissection
+# ordering) of the whole system, gathered on every rank (PCREDUNDANT), applied once by
+# Richardson; the true residual is still checked against ksp_rtol (a second application
+# if needed, else the fallback). Its set-up grows like n^1.5, so it pays only below about
+# 10^4 unknowns (the band of the paper's case: 1.7 against 2.7 ms per step on 2 ranks; the
+# whole 160 x 160 tank: 27 against 15 ms; docs/performance.md, sixth session)
+PETSC_DIRECT = (("ksp_type", "richardson"), ("ksp_max_it", "2"),
+                ("ksp_norm_type", "unpreconditioned"), ("ksp_rtol", "1e-8"),
+                ("pc_type", "redundant"), ("redundant_pc_type", "cholesky"),
+                ("redundant_pc_factor_mat_ordering_type", "nd"))
+PRESSURE_SOLVERS = {"gamg": PETSC_DEFAULTS, "direct": PETSC_DIRECT}
 PETSC_PREFIX = "pressure_"
 
 
@@ -751,13 +764,23 @@ SCHEMA: tuple[Table, ...] = (
             "cell of the particles' split, in the cost model of `load_balance`.",
             check=interval(0.0, 1000.0)),
     )),
-    Table("pressure", "The pressure solve (KSP with options prefix `pressure_`)."),
+    Table("pressure", "The pressure solve (KSP with options prefix `pressure_`).", (
+        Key("solver", STR, "gamg", "The KSP's default options: \"gamg\" = CG + GAMG ("
+            + ", ".join(f"{k}={v}" for k, v in PETSC_DEFAULTS) + "), for any size; "
+            "\"direct\" = a sparse Cholesky factorisation of the whole system on every "
+            "rank, applied once, its residual checked (" + ", ".join(
+                f"{k}={v}" for k, v in PETSC_DIRECT) + "), faster below about 10^4 "
+            "unknowns (a small tank, or the pressure band of the paper's case), slower "
+            "above (its set-up grows like n^1.5; docs/performance.md); needs an open side "
+            "or an outflow. `petsc_options` override either.",
+            check=one_of(*PRESSURE_SOLVERS)),
+    )),
     Table("pressure.petsc_options",
           "PETSc options for the pressure KSP, e.g. `ksp_rtol = 1e-10`: names without "
           "the leading dash and without the `pressure_` prefix; values become strings "
-          "(booleans \"true\"/\"false\"). Default none; the solver's own defaults are "
-          + ", ".join(f"{k}={v}" for k, v in PETSC_DEFAULTS)
-          + " (PETSC_DEFAULTS in gimp_par/case.py). The solver sets them under the "
+          "(booleans \"true\"/\"false\"). Default none; they go on top of the option set of "
+          "`pressure.solver` (PRESSURE_SOLVERS in gimp_par/case.py). The solver sets them "
+          "under the "
           "prefix, so command-line options such as `-pressure_ksp_monitor` also apply.",
           entry=Key("<name>", OPTION, REQUIRED, "PETSc option value.",
                     note="the name must not start with pressure_"),
@@ -1055,11 +1078,16 @@ def _build(values: dict[str, Any], source: str, text: str,
                         "out: open a side (tank.walls) or add an outflow")
 
     band = int(v["method.pressure_band"])
-    if band and not (any(w == "open" for w in walls_by_side.values())
-                     or any(q.kind == "outflow" for q in ports)):
+    closed = not (any(w == "open" for w in walls_by_side.values())
+                  or any(q.kind == "outflow" for q in ports))
+    if band and closed:
         raise CaseError("method.pressure_band", band, "needs an open side or an outflow "
                         "(the held cells take the light phase's pressure, which a closed "
                         "tank does not fix); use 0 in a closed tank")
+    if closed and v["pressure.solver"] == "direct":
+        raise CaseError("pressure.solver", "direct", "needs an open side or an outflow (a "
+                        "closed tank's pressure matrix is singular, constant pressures "
+                        "being its null space, and has no Cholesky factor); use \"gamg\"")
 
     probes: list[Probe] = []
     for name, (px, py) in v["probes"]:
@@ -1097,7 +1125,7 @@ def _build(values: dict[str, Any], source: str, text: str,
                           int(v["output.checkpoints_kept"])),
         probes=tuple(probes),
         obstacles=tuple(obstacles),
-        pressure=PressureSpec(options),
+        pressure=PressureSpec(options, str(v["pressure.solver"])),
         ports=tuple(ports),
         parallel=ParallelSpec(str(v["parallel.load_balance"]),
                               float(v["parallel.particle_cost"])),

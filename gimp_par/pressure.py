@@ -33,7 +33,7 @@ from petsc4py import PETSc
 from gimp_par import balance
 from gimp_par.band import PressureBand
 from gimp_par.boundary import is_closed
-from gimp_par.case import PETSC_DEFAULTS, PETSC_PREFIX
+from gimp_par.case import PETSC_PREFIX, PRESSURE_SOLVERS
 from gimp_par.errors import SimulationError
 from gimp_par.grid import Box, Grid
 from gimp_par.kernels import poisson
@@ -44,7 +44,6 @@ BANDED_ASSEMBLY_FIELDS = (*ASSEMBLY_FIELDS, poisson.FA_HELD)
 
 # the case schema documents both (docs/case_schema.md)
 PREFIX = PETSC_PREFIX
-DEFAULT_OPTIONS = PETSC_DEFAULTS
 
 
 @dataclass
@@ -62,18 +61,19 @@ class SolveStats:
 _pushed: set[str] = set()
 
 
-def push_options(case_options: tuple[tuple[str, str], ...]) -> None:
-    """Put the defaults and the case's options under the `pressure_` prefix.
+def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg") -> None:
+    """Put the option set of `solver` (a key of PRESSURE_SOLVERS) and the case's options
+    under the `pressure_` prefix.
 
     Options given on the command line win over the case file, which wins over the
-    defaults. Options this function pushed for an earlier case are replaced.
+    solver's set. Options this function pushed for an earlier case are replaced.
     """
     opts = PETSc.Options()
     for name in _pushed:
         opts.delValue(name)
     from_cli = {n for n in opts.getAll() if n.startswith(PREFIX)}
     _pushed.clear()
-    merged = dict(DEFAULT_OPTIONS)
+    merged = dict(PRESSURE_SOLVERS[solver])
     merged.update(dict(case_options))
     for key, value in merged.items():
         name = PREFIX + key

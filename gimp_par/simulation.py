@@ -102,7 +102,7 @@ class Simulation:
         self.grid = self._make_grid(None)
         self._petsc_procs = self.grid.proc_sizes  # PETSc's process grid for this tank
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
-        push_options(case.pressure.petsc_options)
+        push_options(case.pressure.petsc_options, case.pressure.solver)
         rho0 = case.fluid.density
         self.physics = Physics(
             rho0=rho0,

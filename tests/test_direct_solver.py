@@ -1,0 +1,92 @@
+"""`pressure.solver = "direct"` (CG + a redundant sparse Cholesky factorisation): the same
+pressure as CG + GAMG, in one iteration, with and without the pressure band; its case key.
+
+In process, at any rank count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers import ROOT
+from mpi4py import MPI
+
+from gimp_par.case import PRESSURE_SOLVERS, load_case
+from gimp_par.errors import CaseError
+from gimp_par.grid import N_STATE_FIELDS
+from gimp_par.pressure import PressureSolver, push_options
+from gimp_par.simulation import Simulation
+from gimp_par.step import light_phase_reference
+
+# the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s
+COARSE = ["grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3"]
+
+
+def _gathered(comm: MPI.Comm, solver: PressureSolver) -> np.ndarray:
+    """The whole tank's cell pressures (Pa), row-major, on every rank."""
+    c = solver.owned_cells
+    out = np.zeros((solver.grid.nyc, solver.grid.nxc))
+    own = solver.x.getArray(readonly=True).reshape(c.shape)
+    for b, v in comm.allgather((c, np.ascontiguousarray(own))):
+        out[b.j0:b.j1, b.i0:b.i1] = v
+    return out
+
+
+@pytest.mark.parametrize("band", [0, 3])
+def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -> None:
+    """On the coarse dam break's state at t = 0.1 s, the direct solve's pressure is the
+    CG + GAMG solve's within 1e-6 of the largest pressure (both at ksp_rtol 1e-8), and it
+    takes one CG iteration."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE)
+    sim = Simulation(case, comm)
+    while sim.loop.t < 0.1:
+        dt = sim.choose_dt()
+        res = sim.stepper.step(dt)
+        sim.loop.t += dt
+        sim.loop.step += 1
+        sim.check_health(res.lost, res.out_of_array, res.removed)
+    st, g, ph = sim.stepper, sim.grid, sim.physics
+    acc, _ = st.transfer_to_grid()
+    prev = g.local_view(g.state_local, N_STATE_FIELDS)
+    even = case.parallel.load_balance == "particles"
+    eps_rho = case.method.air_density_ratio * case.fluid.density
+    light = (eps_rho, light_phase_reference(g, ph.gravity), *ph.gravity)
+    pressures, stats = {}, {}
+    try:
+        for name in ("gamg", "direct"):
+            # the KSP reads the options when it is created (with a band: at its first solve)
+            push_options((), name)
+            solver = PressureSolver(g, ph.rho0, even_split=even, band=band,
+                                    light=light)
+            solver.update_band(acc)
+            solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0, st.noslip)
+            solver.assemble(dt)
+            stats[name] = solver.solve()
+            pressures[name] = _gathered(comm, solver)
+            solver.destroy()
+    finally:
+        push_options(case.pressure.petsc_options, case.pressure.solver)
+    scale = float(np.abs(pressures["gamg"]).max())
+    worst = float(np.abs(pressures["direct"] - pressures["gamg"]).max())
+    print(f"band {band}: direct vs GAMG {worst / scale:.2e} of the largest pressure "
+          f"({scale:.1f} Pa); iterations {stats['direct'].iterations} against "
+          f"{stats['gamg'].iterations}")
+    assert stats["direct"].reason > 0 and stats["gamg"].reason > 0
+    assert stats["direct"].iterations == 1
+    assert worst <= 1e-6 * scale
+    sim.destroy()
+
+
+def test_solver_key() -> None:
+    """The default is GAMG; "direct" is accepted in an open tank; anything else, or
+    "direct" in a closed tank (singular matrix), names the key."""
+    path = ROOT / "cases/dam_break_fast.toml"
+    assert load_case(path).pressure.solver == "gamg"
+    assert load_case(path, ["pressure.solver=direct"]).pressure.solver == "direct"
+    assert set(PRESSURE_SOLVERS) == {"gamg", "direct"}
+    with pytest.raises(CaseError) as e:
+        load_case(path, ["pressure.solver=lu"])
+    assert e.value.key == "pressure.solver" and "gamg" in str(e.value)
+    with pytest.raises(CaseError) as e:
+        load_case(ROOT / "cases/free_fall.toml", ["pressure.solver=direct"])
+    assert e.value.key == "pressure.solver" and "closed" in str(e.value)
