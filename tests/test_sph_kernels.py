@@ -399,3 +399,63 @@ def test_smallest_distance_only_when_wanted():
     d = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
     np.fill_diagonal(d, np.inf)
     assert dmin == pytest.approx(d.min(), rel=1e-12)
+
+
+def _ls_reference(xa, ya, h, radius, gi0, gj0, nxc, nyc, st):
+    """Plain-Python fit of one particle (the definition in sph.ls_pressure's docstring)
+    and the number of cells within the radius outside the local array."""
+    hs = radius / 3.0
+    s = np.zeros((3, 3))
+    b = np.zeros(3)
+    skipped = 0
+    for j in range(nyc):
+        for i in range(nxc):
+            dx, dy = (i + 0.5) * h - xa, (j + 0.5) * h - ya
+            if dx * dx + dy * dy >= radius * radius:
+                continue
+            il, jl = i - gi0, j - gj0
+            if not (0 <= il < st.shape[1] and 0 <= jl < st.shape[0]):
+                skipped += 1
+                continue
+            if not st[jl, il, sph.S_MC] > 0.0:
+                continue
+            w = sph.quintic_w(math.hypot(dx, dy), hs)
+            e = np.array([1.0, dx / radius, dy / radius])
+            s += w * np.outer(e, e)
+            b += w * st[jl, il, sph.S_P] * e
+    if not s[0, 0] > 0.0:
+        return 0.0, skipped
+    det = np.linalg.det(s)
+    if det > sph.LS_DET_TOL * s[0, 0] * s[1, 1] * s[2, 2]:
+        return float(np.linalg.solve(s, b)[0]), skipped
+    return b[0] / s[0, 0], skipped
+
+
+def test_ls_pressure_matches_the_definition_on_a_random_state():
+    """The vectorised row sums over the circle's cells (weights without sigma) give the
+    plain definition's fit on random wet/dry cells and pressures, particles anywhere in
+    the tank and a local array that does not cover it (the skipped pairs counted)."""
+    rng = np.random.default_rng(7)
+    h, nxc, nyc = 0.01, 24, 18
+    for radius_cells, (gi0, gj0, gnx, gny) in ((2.7, (-3, -3, 30, 24)), (2.4, (4, 2, 12, 10)),
+                                               (0.675, (0, 0, 24, 18))):
+        radius = radius_cells * h
+        wet = rng.random((nyc, nxc)) < 0.7
+        press = rng.normal(1000.0, 300.0, (nyc, nxc))
+
+        def pfun(xc, yc, press=press):
+            return press[int(yc / h), int(xc / h)]
+
+        def wfun(xc, yc, wet=wet):
+            return bool(wet[int(yc / h), int(xc / h)])
+
+        st = make_state(nxc, nyc, h, gi0, gj0, gnx, gny, pfun, wfun)
+        n = 60
+        xs, ys = rng.uniform(0.0, nxc * h, n), rng.uniform(0.0, nyc * h, n)
+        out = np.full(n, np.nan)
+        skipped = sph.ls_pressure(xs, ys, n, h, radius, gi0, gj0, nxc, nyc, st, out)
+        ref = [_ls_reference(xs[a], ys[a], h, radius, gi0, gj0, nxc, nyc, st)
+               for a in range(n)]
+        assert skipped == sum(k for _, k in ref)
+        assert (skipped > 0) == (gnx < nxc)
+        assert np.allclose(out, [p for p, _ in ref], rtol=1e-9, atol=1e-9 * 1000.0)
