@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gimp_par.case import load_case
 from gimp_par.errors import CaseError
 from gimp_par.study import (
     OUTCOMES,
@@ -217,6 +218,11 @@ def test_the_shipped_study_files_are_valid() -> None:
     band = load_study(ROOT / "studies" / "pressure_band.toml")
     assert len(band.runs) == 9 and band.dam_break
     assert sum("method.pressure_band=0" in r.overrides for r in band.runs) == 3
+    solver = load_study(ROOT / "studies" / "pressure_solver.toml")
+    assert len(solver.runs) == 6 and solver.dam_break
+    assert sum('pressure.solver="direct"' in r.overrides for r in solver.runs) == 3
+    for r in solver.runs:  # every run is a valid case
+        load_case(ROOT / "cases" / "dam_break_cfl.toml", list(r.overrides))
 
 
 # -- end to end -------------------------------------------------------------------------
