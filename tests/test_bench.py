@@ -112,6 +112,19 @@ def test_band_counts_its_unknowns_and_builds(comm: MPI.Comm) -> None:
     assert "pressure band 3 cells" in bench.format_table(r)
 
 
+def test_direct_solver_is_reported(comm: MPI.Comm) -> None:
+    """With pressure.solver = "direct" the benchmark names it, labels the set-up as the
+    factorisation, and every solve takes one iteration."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE[1::2], "pressure.solver=direct"])
+    r = bench.run_benchmark(case, comm, steps=3, warmup=1)
+    assert r["pressure_solver"] == "direct"
+    assert r["ksp_iterations"]["max"] == 1 and r["ksp_iterations"]["min"] == 1
+    assert r["petsc_options"]["pressure_pc_type"] == "redundant"
+    table = bench.format_table(r)
+    assert "solve: factorisation" in table and "GAMG set-up" not in table
+
+
 @pytest.mark.parametrize(
     "argv",
     [
