@@ -292,8 +292,8 @@ class PressureSolver:
     def solve(self) -> SolveStats:
         """Solve for the cell pressures (Pa) in `self.x`; raises SimulationError on divergence.
 
-        If CG + GAMG fails (seen once in 40,000 steps: GAMG's Chebyshev smoother made the
-        preconditioner indefinite, reason -8), the step is solved again from the same
+        If the KSP fails (CG + GAMG once in 40,000 steps: GAMG's Chebyshev smoother made
+        the preconditioner indefinite, reason -8), the step is solved again from the same
         initial guess with CG + block-Jacobi/ICC(0) (prefix `pressure_fallback_`), which is
         always SPD: slower, but it keeps a long run alive. Only if that fails too does the
         run stop. With a band the fallback solves the whole (symmetric) matrix.

@@ -568,7 +568,8 @@ class Simulation:
         lp.ksp_its_since_row.append(res.solve.iterations)
         lp.min_distance = res.min_distance
         if res.solve.fallback:
-            log(self.comm, f"warning: step {lp.step}: CG+GAMG failed; solved with the CG+ICC "
+            log(self.comm, f"warning: step {lp.step}: the pressure KSP "
+                           f"({self.case.pressure.solver}) failed; solved with the CG+ICC "
                            f"fallback ({res.solve.iterations} iterations)")
         t0 = time.perf_counter()
         self.check_health(res.lost, res.out_of_array, res.removed)

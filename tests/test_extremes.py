@@ -61,19 +61,31 @@ def check_bounds(sim: Simulation, rows: list[dict]) -> None:
     assert 0.5 * m_p * vmax**2 <= e0 - min(pe_min, 0.0) + 0.01 * pe0
 
 
-def run_bounded(comm: MPI.Comm, over: list[str]) -> None:
-    """Run the coarse dam break with these overrides and check the bounds."""
+def run_bounded(comm: MPI.Comm, over: list[str]) -> list[dict]:
+    """Run the coarse dam break with these overrides, check the bounds; its rows."""
     case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, *over])
     out = Rows()
     sim = Simulation(case, comm, out)
     sim.run(progress=False)
     check_bounds(sim, out.rows)
     sim.destroy()
+    return out.rows
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
 def test_extreme_parameters_stay_bounded(comm: MPI.Comm, name: str) -> None:
     run_bounded(comm, VARIANTS[name])
+
+
+@pytest.mark.parametrize("ratio", [1e-3, 1e-8])
+def test_direct_solve_at_density_contrasts_up_to_1e8(comm: MPI.Comm, ratio: float) -> None:
+    """pressure.solver = "direct" stays bounded, and one application of its factor meets
+    ksp_rtol on every step, without the fallback, at the default density floor and at a
+    contrast of 1e8 (where the last step's pressure as initial guess failed the
+    divergence test on 98 of 300 steps)."""
+    rows = run_bounded(comm, ["pressure.solver=direct", f"method.air_density_ratio={ratio!r}"])
+    assert len(rows) > 20 and max(r["ksp_its_max"] for r in rows) == 1
+    assert rows[-1]["ksp_fallbacks"] == 0
 
 
 def test_cfl_3_stops_with_energy_growth(comm: MPI.Comm) -> None:
