@@ -207,12 +207,14 @@ def test_restart_with_inflow_and_outflow_is_bit_identical(tmp_path: Path) -> Non
         assert np.array_equal(a[k], b[k]), k
 
 
-@pytest.mark.parametrize("scene", ["dam_break", "through"])
+@pytest.mark.parametrize("scene", ["dam_break", "through", "dam_break_direct"])
 def test_restart_with_a_pressure_band_is_bit_identical(tmp_path: Path, scene: str) -> None:
     """The band is rebuilt with each fresh preconditioner set-up (every 50 steps, where
     checkpoints fall), so a restart from the first checkpoint continues bit for bit; the
-    channel also seeds the band at its inflow."""
+    channel also seeds the band at its inflow; the direct solve too."""
     band = ["--set", "method.pressure_band=3"]
+    if scene == "dam_break_direct":
+        band += ["--set", "pressure.solver=direct"]
     if scene == "through":
         args = [*_through_args(tmp_path), *band]
     else:
