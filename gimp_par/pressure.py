@@ -2,8 +2,9 @@
 
 The matrix pattern (5-point, only neighbours that exist) is built once; each step
 refreshes its values and the right-hand side from the face densities and intermediate
-velocities (kernels/poisson.py), solves with CG + GAMG under the options prefix
-`pressure_`, and projects the face velocities. The previous pressure is the initial
+velocities (kernels/poisson.py), solves with CG + GAMG (or, `pressure.solver =
+"direct"`, a redundant sparse Cholesky factorisation) under the options prefix
+`pressure_`, and projects the face velocities. The previous pressure is CG's initial
 guess. Case-file PETSc options go under the prefix; the command line wins over them.
 
 The solve has its own split of the cells, PETSc's even one, whatever split the
