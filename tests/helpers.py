@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from mpi4py import MPI
 
 from gimp_par.case import load_case
 from gimp_par.simulation import Simulation
+from gimp_par.step import light_phase_reference
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -62,3 +64,31 @@ def run_case(comm: MPI.Comm, path: str, overrides: list[str]) -> tuple[Simulatio
     sim = Simulation(case, comm, out)
     sim.run(progress=False)
     return sim, out.rows
+
+
+def advance(sim: Simulation, steps: int) -> float:
+    """Take `steps` steps of `sim` as its run loop does (health checks included), without
+    output; returns the last dt (s)."""
+    dt = 0.0
+    for _ in range(steps):
+        dt = sim.choose_dt()
+        res = sim.stepper.step(dt)
+        sim.loop.t += dt
+        sim.loop.step += 1
+        sim.check_health(res.lost, res.out_of_array, res.removed)
+    return dt
+
+
+def light_phase(sim: Simulation) -> tuple[float, float]:
+    """(eps_rho kg/m^3, ref m^2/s^2): the light phase's pressure is eps_rho (ref + g.x)."""
+    case = sim.case
+    eps_rho = case.method.air_density_ratio * case.fluid.density
+    return eps_rho, light_phase_reference(sim.grid, sim.physics.gravity)
+
+
+def gather_cells(comm: MPI.Comm, box, values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The whole-tank array (ny, nx) from each rank's `values` on its `box`."""
+    out = np.zeros(shape, values.dtype)
+    for b, v in comm.allgather((box, np.ascontiguousarray(values))):
+        out[b.j0:b.j1, b.i0:b.i1] = v
+    return out

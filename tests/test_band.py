@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import ROOT
+from helpers import ROOT, advance, gather_cells, light_phase
 from mpi4py import MPI
 
 from gimp_par.balance import even_deal
@@ -21,7 +21,6 @@ from gimp_par.kernels import band as kband
 from gimp_par.kernels.gimp import F_MC
 from gimp_par.pressure import PressureSolver
 from gimp_par.simulation import Simulation
-from gimp_par.step import light_phase_reference
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell)
 COARSE_BAND = ["grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3",
@@ -66,37 +65,11 @@ def test_even_deal_keeps_the_order_and_balances(comm: MPI.Comm) -> None:
         assert max(sizes) - min(sizes) <= 1, sizes
 
 
-def _advance(sim: Simulation, steps: int) -> float:
-    dt = 0.0
-    for _ in range(steps):
-        dt = sim.choose_dt()
-        res = sim.stepper.step(dt)
-        sim.loop.t += dt
-        sim.loop.step += 1
-        sim.check_health(res.lost, res.out_of_array, res.removed)
-    return dt
-
-
-def _light(sim: Simulation) -> tuple[float, float]:
-    """(eps_rho kg/m^3, ref m^2/s^2): the light phase's pressure is eps_rho (ref + g.x)."""
-    case = sim.case
-    eps_rho = case.method.air_density_ratio * case.fluid.density
-    return eps_rho, light_phase_reference(sim.grid, sim.physics.gravity)
-
-
 def _light_pressure(sim: Simulation, j0: int, j1: int) -> np.ndarray:
     """The light phase's hydrostatic pressure (Pa) of cell rows [j0, j1), as a column."""
-    eps_rho, ref = _light(sim)
+    eps_rho, ref = light_phase(sim)
     yc = (np.arange(j0, j1) + 0.5) * sim.grid.h
     return (eps_rho * (ref - 9.8 * yc))[:, None]
-
-
-def _global(comm: MPI.Comm, box, values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """The whole-tank array (ny, nx) from each rank's `values` on its `box`."""
-    out = np.zeros(shape, values.dtype)
-    for b, v in comm.allgather((box, np.ascontiguousarray(values))):
-        out[b.j0:b.j1, b.i0:b.i1] = v
-    return out
 
 
 def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
@@ -109,12 +82,12 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
     sim = Simulation(case, comm)
     dt = 0.0
     while sim.loop.t < 0.1:
-        dt = _advance(sim, 1)
+        dt = advance(sim, 1)
     st, g = sim.stepper, sim.grid
     acc, _ = st.transfer_to_grid()
     prev = g.local_view(g.state_local, N_STATE_FIELDS)
     even = case.parallel.load_balance == "particles"
-    eps_rho, ref = _light(sim)
+    eps_rho, ref = light_phase(sim)
     banded = PressureSolver(g, sim.physics.rho0, even_split=even, band=3,
                             light=(eps_rho, ref, *sim.physics.gravity))
     full = st.solver
@@ -126,12 +99,12 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
     assert banded.A.isSymmetric(1e-12)
     shape = (g.nyc, g.nxc)
     sb = banded.owned_cells
-    p_band = _global(comm, sb, banded.x.getArray(readonly=True).reshape(sb.shape), shape)
-    p_full = _global(comm, sb, full.x.getArray(readonly=True).reshape(sb.shape), shape)
+    p_band = gather_cells(comm, sb, banded.x.getArray(readonly=True).reshape(sb.shape), shape)
+    p_full = gather_cells(comm, sb, full.x.getArray(readonly=True).reshape(sb.shape), shape)
     oc, (gi0, gj0) = g.owned_cells, g.origin
-    mass = _global(comm, oc, acc[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, F_MC] > 0.0,
+    mass = gather_cells(comm, oc, acc[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, F_MC] > 0.0,
                    shape)
-    held = _global(comm, oc, banded.band.held(oc), shape).astype(bool)
+    held = gather_cells(comm, oc, banded.band.held(oc), shape).astype(bool)
     scale = float(np.abs(p_full).max())
     worst = float(np.abs(p_band - p_full)[mass].max())
     print(f"band vs whole tank: {worst / scale:.2e} of the largest pressure; "
@@ -154,7 +127,7 @@ def test_mass_never_comes_near_a_held_cell(comm: MPI.Comm) -> None:
     band = sim.solver.band
     steps = 0
     while sim.loop.t < 0.3:
-        _advance(sim, 1)
+        advance(sim, 1)
         steps += 1
         gb, oc = band.ghost, sim.grid.owned_cells
         held = (1 - band._active).astype(np.uint8)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import ROOT
+from helpers import ROOT, advance, gather_cells, light_phase
 from mpi4py import MPI
 
 from gimp_par.case import PRESSURE_SOLVERS, load_case
@@ -16,20 +16,9 @@ from gimp_par.errors import CaseError
 from gimp_par.grid import N_STATE_FIELDS
 from gimp_par.pressure import PressureSolver, push_options
 from gimp_par.simulation import Simulation
-from gimp_par.step import light_phase_reference
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s
 COARSE = ["grid.cell_size=0.0146", "particles.spacing=0.0146", "time.end=0.3"]
-
-
-def _gathered(comm: MPI.Comm, solver: PressureSolver) -> np.ndarray:
-    """The whole tank's cell pressures (Pa), row-major, on every rank."""
-    c = solver.owned_cells
-    out = np.zeros((solver.grid.nyc, solver.grid.nxc))
-    own = solver.x.getArray(readonly=True).reshape(c.shape)
-    for b, v in comm.allgather((c, np.ascontiguousarray(own))):
-        out[b.j0:b.j1, b.i0:b.i1] = v
-    return out
 
 
 @pytest.mark.parametrize("band", [0, 3])
@@ -39,18 +28,14 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
     takes one CG iteration."""
     case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE)
     sim = Simulation(case, comm)
+    dt = 0.0
     while sim.loop.t < 0.1:
-        dt = sim.choose_dt()
-        res = sim.stepper.step(dt)
-        sim.loop.t += dt
-        sim.loop.step += 1
-        sim.check_health(res.lost, res.out_of_array, res.removed)
+        dt = advance(sim, 1)
     st, g, ph = sim.stepper, sim.grid, sim.physics
     acc, _ = st.transfer_to_grid()
     prev = g.local_view(g.state_local, N_STATE_FIELDS)
     even = case.parallel.load_balance == "particles"
-    eps_rho = case.method.air_density_ratio * case.fluid.density
-    light = (eps_rho, light_phase_reference(g, ph.gravity), *ph.gravity)
+    light = (*light_phase(sim), *ph.gravity)
     pressures, stats = {}, {}
     try:
         for name in ("gamg", "direct"):
@@ -62,7 +47,9 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
             solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0, st.noslip)
             solver.assemble(dt)
             stats[name] = solver.solve()
-            pressures[name] = _gathered(comm, solver)
+            c = solver.owned_cells
+            pressures[name] = gather_cells(comm, c, solver.x.getArray(readonly=True)
+                                           .reshape(c.shape), (g.nyc, g.nxc))
             solver.destroy()
     finally:
         push_options(case.pressure.petsc_options, case.pressure.solver)
