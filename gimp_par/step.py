@@ -269,6 +269,8 @@ class Stepper:
                 ph.gravity[0],
                 ph.gravity[1],
                 want_min_distance,
+                self.work("acc_x", n_all),
+                self.work("acc_y", n_all),
                 gxa,
                 gya,
             )

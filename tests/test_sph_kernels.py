@@ -44,7 +44,7 @@ def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, 
     dmin = sph.sph_pressure_gradient(
         xs, ys, ps, vs, co, n_own, n, radius, cell, x0, y0, ncx, ncy, cs,
         boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], want_min,
-        ox, oy)
+        np.full(n, np.nan), np.full(n, np.nan), ox, oy)
     return ox, oy, dmin
 
 

@@ -209,6 +209,10 @@ def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
 # error_model="numpy" (no ZeroDivisionError branch) and reassociation of the two sums.
 # Measured on 409,600 particles: 1.5-2.1x faster on a lattice, 2.0-2.9x on a lattice
 # jittered by 0.3 spacing, where the branchy loop mispredicted (docs/performance.md).
+# Each pair of real particles is then evaluated once, for both (a bin meets itself, its
+# east neighbour and the row of 3 bins above it): half the kernel evaluations, 1.5x
+# faster than visiting the 3 x 3 bins of every particle (developed dam break, 3,200
+# particles: 0.63 against 0.95 ms; docs/performance.md, seventh session).
 _VECTOR = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz", "arcp"})
 
 
@@ -240,25 +244,12 @@ def _dwdr_over_r(rr, inv_hs, r2floor):
 
 
 @numba.njit(**_VECTOR)
-def _row_real(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor):
-    """sum_b (p_a + p_b) D(q_b) V_b (x_a - x_b) / r_b over b in [lo, hi) of the sorted
-    copies, D the quintic's dW/dr without its constant sigma/hs (q = r/hs)."""
-    sx = 0.0
-    sy = 0.0
-    for m in range(lo, hi):
-        dx = xa - xs[m]
-        dy = ya - ys[m]
-        f = (pa + ps[m]) * vs[m] * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
-        sx += f * dx
-        sy += f * dy
-    return sx, sy
-
-
-@numba.njit(**_VECTOR)
 def _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, mx, cx, my, cy,
                rho0, gx, gy):
-    """As _row_real over the images b' = (mx x_b + cx, my y_b + cy), whose pressure is
-    p_b + rho0 g.(x_b' - x_b) (hydrostatic mirror)."""
+    """sum_b (p_a + p_b') D(q_b') V_b (x_a - x_b') / r_b' over the images
+    b' = (mx x_b + cx, my y_b + cy) of b in [lo, hi) of the sorted copies, whose pressure
+    is p_b' = p_b + rho0 g.(x_b' - x_b) (hydrostatic mirror); D is the quintic's dW/dr
+    without its constant sigma/hs (q = r/hs)."""
     sx = 0.0
     sy = 0.0
     for m in range(lo, hi):
@@ -290,9 +281,9 @@ def _row_min(xa, ya, lo, hi, xs, ys, skip):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _bins_sum(qx, qy, xa, ya, pa, image, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
-              r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy):
-    """The row sums over the 3 x 3 bins around the point (qx, qy) (m)."""
+def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
+                    r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy):
+    """The image row sums over the 3 x 3 bins around the point (qx, qy) (m)."""
     ix = _bin_index(qx, x0, cell, ncx)
     iy = _bin_index(qy, y0, cell, ncy)
     jx0 = max(ix - 1, 0)
@@ -302,32 +293,55 @@ def _bins_sum(qx, qy, xa, ya, pa, image, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
     for jy in range(max(iy - 1, 0), min(iy + 2, ncy)):
         lo = cell_start[jy * ncx + jx0]
         hi = cell_start[jy * ncx + jx1 + 1]
-        if image:
-            tx, ty = _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor,
-                                mx, cx, my, cy, rho0, gx, gy)
-        else:
-            tx, ty = _row_real(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor)
+        tx, ty = _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor,
+                            mx, cx, my, cy, rho0, gx, gy)
         sx += tx
         sy += ty
+    return sx, sy
+
+
+@numba.njit(**_VECTOR)
+def _row_pairs(xa, ya, pa, va, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, acc_x, acc_y, tmp):
+    """The pairs (a, b), b in [lo, hi) of the sorted copies, counted once for both: returns
+    a's sum_b (p_a + p_b) D(q_b) V_b (x_a - x_b) / r_b and subtracts the same pair's
+    (p_a + p_b) D V_a (x_a - x_b) / r_b from b's acc_x, acc_y. Two loops, so that the
+    first (the kernel) vectorises without the stores; tmp holds D between them."""
+    sx = 0.0
+    sy = 0.0
+    for m in range(lo, hi):
+        dx = xa - xs[m]
+        dy = ya - ys[m]
+        f = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+        tmp[m - lo] = f
+        fb = f * vs[m]
+        sx += fb * dx
+        sy += fb * dy
+    for m in range(lo, hi):
+        fa = tmp[m - lo] * va
+        acc_x[m] -= fa * (xa - xs[m])
+        acc_y[m] -= fa * (ya - ys[m])
     return sx, sy
 
 
 @numba.njit(cache=True, error_model="numpy")
 def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0, y0,
                           ncx, ncy, cell_start, bkind, lx, ly, h, rho0, gx, gy,
-                          want_min, out_gx, out_gy):
+                          want_min, acc_x, acc_y, out_gx, out_gy):
     """SPH pressure gradient (Pa/m), METHOD.md eq. 7, for the owned particles.
 
     <grad p>_a = sum_b (p_a + p_b) dW/dr(r_ab, radius/3) (x_a - x_b)/r_ab V_b over
     b != a within ``radius`` (m): owned and ghost particles, given as the copies
     xs, ys, ps (absolute pressure, Pa), vs (V_b, m^2) sorted by bin with ``order``
     (build_cell_list over n_all particles, bin side ``cell`` >= radius, then
-    gather_by_bin); order[k] < n_own marks an owned particle. bkind (int64[4, n]:
-    boundary faces of the left, right, bottom, top sides, 1 = prescribed velocity;
-    gimp_par/boundary.py) at x = 0, lx, y = 0, ly (m), faces of side h: each wall (the
-    face level with a) within the radius of a adds the mirror images b' of all
-    particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0 in
-    kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
+    gather_by_bin); order[k] < n_own marks an owned particle. Each pair of real
+    particles is evaluated once (the term is antisymmetric but for its volume factor):
+    a bin meets itself, its east neighbour and the three bins above it, and the sums
+    gather in acc_x, acc_y (scratch, length >= n_all, in the sorted order). bkind
+    (int64[4, n]: boundary faces of the left, right, bottom, top sides, 1 = prescribed
+    velocity; gimp_par/boundary.py) at x = 0, lx, y = 0, ly (m), faces of side h: each
+    wall (the face level with a) within the radius of a adds the mirror images b' of
+    all particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0
+    in kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
     Writes out_gx[i], out_gy[i] for the owned particles i = order[k] < n_own. Returns,
     if want_min, the smallest distance (m) within the radius between an owned particle
     and another real one (inf if none; 0 for coincident particles), else inf.
@@ -340,6 +354,34 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
     r2max = radius * radius
     r2floor = 1e-24 * r2max
     dmin2 = np.inf
+    # the longest pair range: the rest of a bin and its east neighbour, or a row of 3
+    longest = 0
+    for k in range(ncx * ncy):
+        longest = max(longest, cell_start[k + 1] - cell_start[k])
+    tmp = np.empty(3 * longest + 1)
+    for k in range(n_all):
+        acc_x[k] = 0.0
+        acc_y[k] = 0.0
+    for k in range(n_all):
+        xa = xs[k]
+        ya = ys[k]
+        pa = ps[k]
+        va = vs[k]
+        ix = _bin_index(xa, x0, cell, ncx)
+        iy = _bin_index(ya, y0, cell, ncy)
+        # the rest of a's bin and the bin east of it (contiguous), then the row above
+        east_end = cell_start[iy * ncx + min(ix + 1, ncx - 1) + 1]
+        sx, sy = _row_pairs(xa, ya, pa, va, k + 1, east_end, xs, ys, ps, vs, inv_hs,
+                            r2floor, acc_x, acc_y, tmp)
+        if iy + 1 < ncy:
+            up = (iy + 1) * ncx
+            tx, ty = _row_pairs(xa, ya, pa, va, cell_start[up + max(ix - 1, 0)],
+                                cell_start[up + min(ix + 1, ncx - 1) + 1], xs, ys, ps, vs,
+                                inv_hs, r2floor, acc_x, acc_y, tmp)
+            sx += tx
+            sy += ty
+        acc_x[k] += sx
+        acc_y[k] += sy
     for k in range(n_all):
         a = order[k]
         if a >= n_own:
@@ -347,9 +389,8 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
         xa = xs[k]
         ya = ys[k]
         pa = ps[k]
-        sx, sy = _bins_sum(xa, ya, xa, ya, pa, False, 1.0, 0.0, 1.0, 0.0, xs, ys, ps, vs,
-                           inv_hs, r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0,
-                           gx, gy)
+        sx = acc_x[k]
+        sy = acc_y[k]
         if want_min:
             ix = _bin_index(xa, x0, cell, ncx)
             iy = _bin_index(ya, y0, cell, ncy)
@@ -383,9 +424,10 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
                     my = 1.0 if ky == 0 else -1.0
                     cy = 2.0 * ly if ky == 2 else 0.0
                     # the map is an involution: search the bins around a's image
-                    tx, ty = _bins_sum(mx * xa + cx, my * ya + cy, xa, ya, pa, True,
-                                       mx, cx, my, cy, xs, ys, ps, vs, inv_hs, r2floor,
-                                       cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy)
+                    tx, ty = _image_bins_sum(mx * xa + cx, my * ya + cy, xa, ya, pa,
+                                             mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
+                                             r2floor, cell, x0, y0, ncx, ncy, cell_start,
+                                             rho0, gx, gy)
                     sx += tx
                     sy += ty
         out_gx[a] = coef * sx
