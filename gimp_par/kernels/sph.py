@@ -301,29 +301,6 @@ def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
 
 
 @numba.njit(**_VECTOR)
-def _row_pairs(xa, ya, pa, va, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, acc_x, acc_y, tmp):
-    """The pairs (a, b), b in [lo, hi) of the sorted copies, counted once for both: returns
-    a's sum_b (p_a + p_b) D(q_b) V_b (x_a - x_b) / r_b and subtracts the same pair's
-    (p_a + p_b) D V_a (x_a - x_b) / r_b from b's acc_x, acc_y. Two loops, so that the
-    first (the kernel) vectorises without the stores; tmp holds D between them."""
-    sx = 0.0
-    sy = 0.0
-    for m in range(lo, hi):
-        dx = xa - xs[m]
-        dy = ya - ys[m]
-        f = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
-        tmp[m - lo] = f
-        fb = f * vs[m]
-        sx += fb * dx
-        sy += fb * dy
-    for m in range(lo, hi):
-        fa = tmp[m - lo] * va
-        acc_x[m] -= fa * (xa - xs[m])
-        acc_y[m] -= fa * (ya - ys[m])
-    return sx, sy
-
-
-@numba.njit(cache=True, error_model="numpy")
 def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0, y0,
                           ncx, ncy, cell_start, bkind, lx, ly, h, rho0, gx, gy,
                           want_min, acc_x, acc_y, out_gx, out_gy):
@@ -369,17 +346,36 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
         va = vs[k]
         ix = _bin_index(xa, x0, cell, ncx)
         iy = _bin_index(ya, y0, cell, ncy)
-        # the rest of a's bin and the bin east of it (contiguous), then the row above
-        east_end = cell_start[iy * ncx + min(ix + 1, ncx - 1) + 1]
-        sx, sy = _row_pairs(xa, ya, pa, va, k + 1, east_end, xs, ys, ps, vs, inv_hs,
-                            r2floor, acc_x, acc_y, tmp)
-        if iy + 1 < ncy:
-            up = (iy + 1) * ncx
-            tx, ty = _row_pairs(xa, ya, pa, va, cell_start[up + max(ix - 1, 0)],
-                                cell_start[up + min(ix + 1, ncx - 1) + 1], xs, ys, ps, vs,
-                                inv_hs, r2floor, acc_x, acc_y, tmp)
-            sx += tx
-            sy += ty
+        # two contiguous ranges: the rest of a's bin and the bin east of it, then the
+        # row of 3 bins above
+        sx = 0.0
+        sy = 0.0
+        for part in range(2):
+            if part == 0:
+                lo = k + 1
+                hi = cell_start[iy * ncx + min(ix + 1, ncx - 1) + 1]
+            elif iy + 1 < ncy:
+                up = (iy + 1) * ncx
+                lo = cell_start[up + max(ix - 1, 0)]
+                hi = cell_start[up + min(ix + 1, ncx - 1) + 1]
+            else:
+                break
+            # three loops, so that the one with the reassociated (vectorised) sums has no
+            # stores: a loop that stores gets a run-time overlap test of its arrays'
+            # addresses from LLVM, and its vector and scalar versions would sum in
+            # different orders, making the result depend on where arrays were allocated
+            for m in range(lo, hi):
+                dx = xa - xs[m]
+                dy = ya - ys[m]
+                tmp[m - lo] = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+            for m in range(lo, hi):
+                fb = tmp[m - lo] * vs[m]
+                sx += fb * (xa - xs[m])
+                sy += fb * (ya - ys[m])
+            for m in range(lo, hi):
+                fa = tmp[m - lo] * va
+                acc_x[m] -= fa * (xa - xs[m])
+                acc_y[m] -= fa * (ya - ys[m])
         acc_x[k] += sx
         acc_y[k] += sy
     for k in range(n_all):
