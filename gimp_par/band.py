@@ -69,6 +69,7 @@ class PressureBand:
         self._core_ghost = np.zeros(shape, np.uint8)
         self.builds = 0
         self.built = False
+        self.active_box = Box(0, 0, 0, 0)  # cells, set at a build
 
     def _mark_mass(self, acc: np.ndarray) -> None:
         """This rank's owned cells with particle mass (or next to an inflow) into `_mass`."""
@@ -110,6 +111,20 @@ class PressureBand:
                                           oc.i0 - gb.i0:oc.i1 - gb.i0]
         self.builds += 1
         self.built = True
+        # the box of the solved cells around this rank, 1 cell wider: beyond it every
+        # face is between held cells, at rest (the light phase), until the next build
+        # (unbounded on a side where the solved cells reach the edge of the flags)
+        jj, ii = np.nonzero(self._active)
+        if ii.size:
+            gb, (ny, nx) = self.ghost, self._active.shape
+            far = 1 << 40
+            self.active_box = Box(
+                int(ii.min()) + gb.i0 - 1 if ii.min() > 0 else -far,
+                int(ii.max()) + gb.i0 + 2 if ii.max() < nx - 1 else far,
+                int(jj.min()) + gb.j0 - 1 if jj.min() > 0 else -far,
+                int(jj.max()) + gb.j0 + 2 if jj.max() < ny - 1 else far)
+        else:
+            self.active_box = Box(0, 0, 0, 0)
 
     def held(self, box: Box) -> np.ndarray:
         """1 where a cell of `box` (inside the tank, within d + 1 cells of the owned ones)

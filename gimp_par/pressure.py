@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from gimp_par import balance
@@ -92,16 +93,22 @@ class PressureSolver:
     """
 
     def __init__(self, grid: Grid, rho0: float, even_split: bool = True, band: int = 0,
-                 light: tuple[float, float, float, float] | None = None) -> None:
+                 light: tuple[float, float, float, float] | None = None,
+                 solver: str = "gamg") -> None:
         self.grid = grid
         self.rho0 = rho0
+        # the band's block under the direct solver is replicated: every rank factors the
+        # whole block itself (as PCREDUNDANT would), from one all-gather of its values
+        self.replicated = bool(band) and solver == "direct"
         if band and light is None:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
         self.band = PressureBand(grid, band) if band else None
         self.light = light if light is not None else (0.0, 0.0, 0.0, 0.0)
         self._assembly_fields = BANDED_ASSEMBLY_FIELDS if band else ASSEMBLY_FIELDS
         self._own_cda = None
-        if even_split and grid.comm.Get_size() > 1:
+        # with a band the block is assembled where the grid's cells are (its rows stay on
+        # the rank that assembles them): no split of the solve's own
+        if even_split and not band and grid.comm.Get_size() > 1:
             even = PETSc.DMDA().create(
                 dim=2, dof=1, sizes=(grid.nxc, grid.nyc), proc_sizes=grid.proc_sizes,
                 stencil_type=PETSc.DMDA.StencilType.STAR, stencil_width=1,
@@ -147,7 +154,6 @@ class PressureSolver:
             self._pres = np.empty(self._pres_move.shape)
         else:
             self.rank_cells = [grid.rank_cell_box(r) for r in range(grid.comm.Get_size())]
-        self.A = cda.createMat()
         self.b = cda.createGlobalVec()
         self.x = cda.createGlobalVec()
         self.x_local = cda.createLocalVec()
@@ -156,22 +162,33 @@ class PressureSolver:
         self._fallback_ksp: PETSc.KSP | None = None
         self.fallbacks = 0
         self.fresh_setup_next = False  # rebuild the preconditioner from scratch next solve
-        rows, cols = self._coo_pattern()
-        self.A.setPreallocationCOO(rows, cols)
-        self.values = np.zeros(cols.size)
-        closed = is_closed(grid.bkind, grid.nxc, grid.nyc)
         self.nullspace = None
-        if closed:
-            self.nullspace = PETSc.NullSpace().create(constant=True, comm=self.A.getComm())
-            self.A.setNullSpace(self.nullspace)
         self.faces = np.zeros((*grid.ghost_nodes.shape, poisson.N_FACE_FIELDS))
-        # the band's block: its rows, sub-matrix, vectors and the scatter from the whole
-        # vectors (built by _build_block), and the owned rows that are held
+        # the operator the KSP solves: the whole matrix, or the band's block (built at
+        # each band build by _build_block, with its vectors and rows)
+        self.A: PETSc.Mat | None = None
         self._block: dict[str, PETSc.Object] = {}
-        self._held_rows = np.zeros(0, np.int64)
-        self._assembled_faces: tuple[np.ndarray, int, int] | None = None
+        self._band_rows = np.zeros(0, np.int64)  # owned row-major cell index per block row
+        self._band_cells = (np.zeros(0, np.int64), np.zeros(0, np.int64))  # their (i, j)
         self._band_changed = False
-        self.ksp = self._new_ksp(self.A) if self.band is None else None
+        self._rebuilt = False  # the block was built since the last solve
+        self._full_pass = True  # compute_faces and project cover every face this step
+        self.ksp: PETSc.KSP | None = None
+        if self.band is None:
+            # the owned cells in row-major order (j outer): the rows
+            jj, ii = np.meshgrid(np.arange(self.owned_cells.j0, self.owned_cells.j1),
+                                 np.arange(self.owned_cells.i0, self.owned_cells.i1),
+                                 indexing="ij")
+            self._cells = (ii.ravel().astype(np.int64), jj.ravel().astype(np.int64))
+            self.A = cda.createMat()
+            rows, cols = self._coo_pattern()
+            self.A.setPreallocationCOO(rows, cols)
+            self.values = np.zeros(cols.size)
+            if is_closed(grid.bkind, grid.nxc, grid.nyc):
+                self.nullspace = PETSc.NullSpace().create(constant=True,
+                                                          comm=self.A.getComm())
+                self.A.setNullSpace(self.nullspace)
+            self.ksp = self._new_ksp(self.A)
 
     def _new_ksp(self, A: PETSc.Mat) -> PETSc.KSP:
         """The main KSP (CG + GAMG by default) under the options prefix `pressure_`."""
@@ -215,9 +232,12 @@ class PressureSolver:
         nu: float,
         noslip: np.ndarray,
     ) -> np.ndarray:
-        """Face densities and velocities v^n, v* on the whole local ghosted region."""
+        """Face densities and velocities v^n, v* on the local ghosted region (with a band:
+        between builds, only on the faces of its active box)."""
         g = self.grid
         gi0, gj0 = g.origin
+        gn = g.ghost_nodes
+        nodes = self._active_nodes(gn)
         poisson.face_velocities(
             acc,
             prev,
@@ -236,8 +256,24 @@ class PressureSolver:
             noslip,
             g.obstacles,
             self.faces,
+            nodes.j0 - gj0,
+            nodes.j1 - gj0,
+            nodes.i0 - gi0,
+            nodes.i1 - gi0,
         )
         return self.faces
+
+    def _active_nodes(self, nodes: Box) -> Box:
+        """The nodes of `nodes` whose faces a step must compute: all of them without a band
+        or at a band build; between builds, those of the band's active box (beyond it
+        every face is between held cells, and the build's pass left the light phase at
+        rest there: v = 0, p = p_h, no mass). Possibly empty."""
+        if self.band is None or self._full_pass:
+            return nodes
+        b = self.band.active_box
+        i0, i1 = max(nodes.i0, b.i0), min(nodes.i1, b.i1 + 1)
+        j0, j1 = max(nodes.j0, b.j0), min(nodes.j1, b.j1 + 1)
+        return Box(i0, max(i0, i1), j0, max(j0, j1))
 
     def update_band(self, acc: np.ndarray) -> None:
         """Rebuild the pressure band if the mass left its core (or a fresh set-up is due)
@@ -252,40 +288,44 @@ class PressureSolver:
         self.faces[ring.j0 - gj0:ring.j1 - gj0, ring.i0 - gi0:ring.i1 - gi0,
                    poisson.FA_HELD] = self.band.held(ring)
         self._band_changed = True
+        self._full_pass = True
 
     def assemble(self, dt: float) -> None:
-        """Refresh matrix values and right-hand side from `self.faces`."""
+        """Refresh matrix values and right-hand side from `self.faces` (with a band: the
+        block's, rebuilt first if the band was)."""
         g = self.grid
         gi0, gj0 = g.origin
-        c = self.owned_cells
+        if self.band is not None:
+            if self._band_changed or not self._block:
+                self._build_block()
+            blk = self._block
+            if self.replicated:
+                # this rank's values and right-hand side, packed for the all-gather
+                nv = self.values.size
+                values, rhs = self._send[:nv], self._send[nv:]
+            else:
+                values, rhs = self.values, blk["b"].getArray()
+            wrong = poisson.assemble(
+                self.faces, gi0, gj0, *self._band_cells, g.nxc, g.nyc, g.h, dt, self.rho0,
+                g.bkind, g.obstacles, True, *self.light, values, rhs)
+            if wrong:
+                raise AssertionError(f"{wrong} cells of the band's block are flagged held")
+            if self.replicated:
+                g.comm.Allgatherv(self._send, [self._recv, self._recv_counts, MPI.DOUBLE])
+                np.take(self._recv, self._recv_values, out=self._all_values)
+                np.take(self._recv, self._recv_rhs, out=blk["b"].getArray())
+                values = self._all_values
+            self.A.setValuesCOO(values, addv=PETSc.InsertMode.INSERT_VALUES)
+            return
         faces = self.faces
         if self.decoupled:
             # the faces the solve's rows read, from the ranks owning them in the grid
             faces = self._face_move.run(self.faces[g.own_slice], self._solve_faces,
                                         self._assembly_fields)
             gi0, gj0 = self._face_origin
-        rhs = self.b.getArray()
-        poisson.assemble(
-            faces,
-            gi0,
-            gj0,
-            c.i0,
-            c.i1,
-            c.j0,
-            c.j1,
-            g.nxc,
-            g.nyc,
-            g.h,
-            dt,
-            self.rho0,
-            g.bkind,
-            g.obstacles,
-            self.band is not None,
-            *self.light,
-            self.values,
-            rhs,
-        )
-        self._assembled_faces = (faces, gi0, gj0)
+        poisson.assemble(faces, gi0, gj0, *self._cells, g.nxc, g.nyc, g.h, dt, self.rho0,
+                         g.bkind, g.obstacles, False, *self.light, self.values,
+                         self.b.getArray())
         self.A.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
         if self.nullspace is not None:
             self.nullspace.remove(self.b)
@@ -297,39 +337,52 @@ class PressureSolver:
         the preconditioner indefinite, reason -8), the step is solved again from the same
         initial guess with CG + block-Jacobi/ICC(0) (prefix `pressure_fallback_`), which is
         always SPD: slower, but it keeps a long run alive. Only if that fails too does the
-        run stop. With a band the fallback solves the whole (symmetric) matrix.
+        run stop. With a band both solve the band's (symmetric) block.
         """
-        self.x.copy(self.x_guess)
         rebuilt = False
         if self.band is not None:
-            rebuilt = self._band_changed
-            stats = self._solve_band()
+            blk = self._block
+            b, x, guess = blk["b"], blk["x"], blk["guess"]
+            rebuilt, self._rebuilt = self._rebuilt, False
+            if self.A.getSize()[0] == 0:  # no mass anywhere: every cell is held
+                return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL),
+                                  rebuilt=rebuilt)
         else:
+            b, x, guess = self.b, self.x, self.x_guess
             if self.fresh_setup_next:
                 # GAMG reuses parts of its earlier set-ups (3.4x cheaper than a fresh one,
                 # and the iterations depend on that history): a periodic fresh set-up makes
                 # the run independent of where it was started, so a restart continues bit
-                # for bit
+                # for bit (with a band, the band is rebuilt instead, with a fresh KSP)
                 self.ksp.destroy()
                 self.ksp = self._new_ksp(self.A)
-            self.ksp.setOperators(self.A)
-            self.ksp.solve(self.b, self.x)
-            stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
-                               int(self.ksp.getConvergedReason()),
-                               unknowns=self.grid.nxc * self.grid.nyc)
         self.fresh_setup_next = False
-        stats.rebuilt = rebuilt
-        if stats.reason >= 0:
-            return stats
-        first = stats
+        x.copy(guess)
+        self.ksp.setOperators(self.A)
+        self.ksp.solve(b, x)
+        stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
+                           int(self.ksp.getConvergedReason()), unknowns=self.A.getSize()[0],
+                           rebuilt=rebuilt)
+        if stats.reason < 0:
+            stats = self._solve_fallback(stats, b, x, guess)
+        if self.band is not None:
+            mine = x.getArray(readonly=True)
+            if self.replicated:
+                mine = mine[self._row_start:self._row_start + self._band_rows.size]
+            self.x.getArray()[self._band_rows] = mine
+        return stats
+
+    def _solve_fallback(self, first: SolveStats, b: PETSc.Vec, x: PETSc.Vec,
+                        guess: PETSc.Vec) -> SolveStats:
+        """Solve again with the CG + ICC fallback from the same initial guess."""
         fb = self._fallback()
-        self.x_guess.copy(self.x)
+        guess.copy(x)
         fb.setOperators(self.A)
-        fb.solve(self.b, self.x)
+        fb.solve(b, x)
         reason = int(fb.getConvergedReason())
         stats = SolveStats(
             first.iterations + fb.getIterationNumber(), fb.getResidualNorm(), reason, True,
-            first.unknowns, rebuilt,
+            first.unknowns, first.rebuilt,
         )
         self.fallbacks += 1
         if reason < 0:
@@ -342,52 +395,102 @@ class PressureSolver:
         return stats
 
     def _build_block(self) -> None:
-        """The band's rows (re-dealt evenly over the ranks), their sub-matrix, vectors,
-        scatter and a fresh KSP (collective). The held rows are those flagged in the
-        faces the last assembly read."""
+        """The band's block (collective): the solved cells of this rank (those not flagged
+        FA_HELD in `self.faces`) are its rows, numbered rank by rank in row-major order;
+        its COO pattern (S, W, C, E, N over the solved neighbours, as
+        kernels/poisson.assemble writes them), vectors and a fresh KSP. The held
+        cells' pressures are set here: p_h does not change with time."""
         for obj in self._block.values():
             obj.destroy()
         if self.ksp is not None:
             self.ksp.destroy()
-        faces, gi0, gj0 = self._assembled_faces
-        c = self.owned_cells
-        held = faces[c.j0 - gj0:c.j1 - gj0, c.i0 - gi0:c.i1 - gi0, poisson.FA_HELD] > 0.5
-        held = held.ravel()  # row-major (j outer), the order of the owned rows
-        self._held_rows = np.flatnonzero(held)
-        rstart, _ = self.A.getOwnershipRange()
-        mine = (rstart + np.flatnonzero(~held)).astype(PETSc.IntType)
-        rows = balance.even_deal(self.grid.comm, mine)
-        comm = self.A.getComm()
-        is_ = PETSc.IS().createGeneral(rows, comm=comm)
-        sub = self.A.createSubMatrix(is_, is_)
-        xs, bs = sub.createVecs()
-        self._block = {"is": is_, "A": sub, "x": xs, "b": bs,
-                       "scatter": PETSc.Scatter().create(self.x, is_, xs, None)}
-        self.ksp = self._new_ksp(sub)
-        self._band_changed = False
-
-    def _solve_band(self) -> SolveStats:
-        """Solve the band's block; the held rows take their right-hand side (p_h)."""
-        if self._band_changed or not self._block:
-            self._build_block()
+        g, c, ring = self.grid, self.owned_cells, self.cell_ghost
+        comm = g.comm
+        gi0, gj0 = g.origin
+        held_ring = self.faces[ring.j0 - gj0:ring.j1 - gj0, ring.i0 - gi0:ring.i1 - gi0,
+                               poisson.FA_HELD] > 0.5
+        held = held_ring[c.j0 - ring.j0:c.j1 - ring.j0, c.i0 - ring.i0:c.i1 - ring.i0].ravel()
+        rows = np.flatnonzero(~held)
+        n = int(rows.size)
+        start = comm.exscan(n) if comm.Get_size() > 1 else 0
+        start = int(start or 0)
+        total = int(comm.allreduce(n))
+        # the block's number of every cell one cell around the owned ones (-1: held)
+        number = self.cda.createGlobalVec()
+        numbers = np.full(held.size, -1.0)
+        numbers[rows] = start + np.arange(n)
+        number.setArray(numbers)
+        number_local = self.cda.createLocalVec()
+        self.cda.globalToLocal(number, number_local, addv=PETSc.InsertMode.INSERT_VALUES)
+        num = number_local.getArray(readonly=True).reshape(ring.shape).round().astype(np.int64)
+        number.destroy()
+        number_local.destroy()
+        jj, ii = np.divmod(rows, c.i1 - c.i0)
+        ii, jj = ii + c.i0, jj + c.j0
+        offsets = ((0, -1), (-1, 0), (0, 0), (1, 0), (0, 1))  # S, W, C, E, N
+        ci = np.stack([ii + di for di, _ in offsets], axis=1)
+        cj = np.stack([jj + dj for _, dj in offsets], axis=1)
+        inside = (ci >= 0) & (ci < g.nxc) & (cj >= 0) & (cj < g.nyc)
+        li = np.clip(ci - ring.i0, 0, ring.i1 - ring.i0 - 1)
+        lj = np.clip(cj - ring.j0, 0, ring.j1 - ring.j0 - 1)
+        col = np.where(inside, num[lj, li], -1)
+        if np.any(inside & ((col >= 0) == held_ring[lj, li])):
+            raise AssertionError("the band's numbering and its held flags disagree")
+        keep = col >= 0
+        coo_rows = np.broadcast_to((start + np.arange(n))[:, None], col.shape)[keep]
+        coo_cols = col[keep]
+        nv = int(coo_cols.size)
+        self.values = np.zeros(nv)
+        if self.replicated:
+            A = self._replicated_block(comm, coo_rows, coo_cols, n)
         else:
-            blk = self._block
-            self.A.createSubMatrix(blk["is"], blk["is"], submat=blk["A"])
-        blk = self._block
-        if self._held_rows.size:
-            x, b = self.x.getArray(), self.b.getArray(readonly=True)
-            x[self._held_rows] = b[self._held_rows]  # identity rows: p = p_h
-        if blk["A"].getSize()[0] == 0:  # no mass anywhere: every cell is held
-            return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL), unknowns=0)
-        sc = blk["scatter"]
-        sc.scatter(self.b, blk["b"], addv=PETSc.InsertMode.INSERT_VALUES)
-        sc.scatter(self.x, blk["x"], addv=PETSc.InsertMode.INSERT_VALUES)
-        self.ksp.setOperators(blk["A"])
-        self.ksp.solve(blk["b"], blk["x"])
-        sc.scatter(blk["x"], self.x, addv=PETSc.InsertMode.INSERT_VALUES,
-                   mode=PETSc.ScatterMode.REVERSE)
-        return SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
-                          int(self.ksp.getConvergedReason()), unknowns=blk["A"].getSize()[0])
+            A = PETSc.Mat().createAIJ(size=((n, total), (n, total)), comm=self.cda.getComm())
+            A.setPreallocationCOO(coo_rows.astype(PETSc.IntType),
+                                  coo_cols.astype(PETSc.IntType))
+        self._row_start = start
+        xs, bs = A.createVecs()
+        x_own = self.x.getArray()
+        if n < held.size:
+            eps_rho, ref, gx, gy = self.light
+            hj, hi = np.divmod(np.flatnonzero(held), c.i1 - c.i0)
+            x_own[held] = eps_rho * (ref + gx * (hi + c.i0 + 0.5) * g.h
+                                     + gy * (hj + c.j0 + 0.5) * g.h)
+        # the initial guess: the last pressure (the direct solver starts from zero)
+        if not self.replicated:
+            xs.getArray()[:] = x_own[rows]
+        self._block = {"A": A, "x": xs, "b": bs, "guess": xs.duplicate()}
+        self.A = A
+        self._band_rows = rows
+        self._band_cells = (np.ascontiguousarray(ii, np.int64), np.ascontiguousarray(jj, np.int64))
+        self.ksp = self._new_ksp(A)
+        self._band_changed = False
+        self._rebuilt = True
+
+    def _replicated_block(self, comm: MPI.Comm, coo_rows: np.ndarray, coo_cols: np.ndarray,
+                          n: int) -> PETSc.Mat:
+        """The whole block on this rank alone (PETSC_COMM_SELF), its COO pattern the
+        ranks' patterns in rank order, and the plan of the per-step all-gather: rank r
+        sends its nv_r values then its n_r right-hand sides (collective)."""
+        nv = int(coo_cols.size)
+        parts = comm.allgather((np.asarray(coo_rows, np.int64), np.asarray(coo_cols, np.int64), n))
+        all_rows = np.concatenate([r for r, _, _ in parts])
+        all_cols = np.concatenate([c for _, c, _ in parts])
+        sizes = np.array([[c.size, k] for _, c, k in parts], np.int64)  # (nv_r, n_r)
+        counts = sizes.sum(axis=1)
+        displs = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._send = np.zeros(nv + n)
+        self._recv = np.zeros(int(counts.sum()))
+        self._recv_counts = (counts.tolist(), displs.tolist())
+        self._recv_values = np.concatenate(
+            [d + np.arange(v) for d, (v, _) in zip(displs, sizes, strict=True)]).astype(np.int64)
+        self._recv_rhs = np.concatenate(
+            [d + v + np.arange(k) for d, (v, k) in zip(displs, sizes, strict=True)]
+        ).astype(np.int64)
+        self._all_values = np.zeros(all_cols.size)
+        total = int(sizes[:, 1].sum())
+        A = PETSc.Mat().createAIJ(size=(total, total), comm=PETSc.COMM_SELF)
+        A.setPreallocationCOO(all_rows.astype(PETSc.IntType), all_cols.astype(PETSc.IntType))
+        return A
 
     def _fallback(self) -> PETSc.KSP:
         """The robust fallback KSP (created on first use)."""
@@ -418,8 +521,10 @@ class PressureSolver:
             g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
             pres = self.x_local.getArray(readonly=True).reshape(pc.shape)
         gi0, gj0 = g.origin
-        n = g.owned_nodes
-        state = g.owned_view(g.state_global, 8)
+        n = self._active_nodes(g.owned_nodes)
+        self._full_pass = False
+        state = g.owned_view(g.state_global, 8)[n.j0 - g.owned_nodes.j0:,
+                                               n.i0 - g.owned_nodes.i0:]
         poisson.project(
             self.faces,
             acc,

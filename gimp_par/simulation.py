@@ -158,7 +158,8 @@ class Simulation:
             light = (eps_rho, ref, *self.physics.gravity)
         self.solver = PressureSolver(self.grid, self.case.fluid.density,
                                      even_split=self.case.parallel.load_balance == "particles",
-                                     band=band, light=light)
+                                     band=band, light=light,
+                                     solver=self.case.pressure.solver)
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
 
     def rebalance(self) -> bool:

@@ -176,3 +176,35 @@ def test_a_tank_without_mass_holds_every_cell(comm: MPI.Comm) -> None:
     p = solver.x.getArray(readonly=True).reshape(sb.shape)
     assert np.allclose(p, _light_pressure(sim, sb.j0, sb.j1), rtol=1e-12, atol=0.0)
     sim.destroy()
+
+
+@pytest.mark.parametrize("solver", ["gamg", "direct"])
+def test_faces_beyond_the_active_box_need_no_pass(comm: MPI.Comm, solver: str) -> None:
+    """Between band builds, compute_faces and project skip the faces beyond the band's
+    active box (all between held cells, left at rest by the build's pass). Over the
+    coarse dam break to 0.2 s (CFL step, so v* there would change with dt), that run is
+    bit for bit the run that passes over every face at every step, and the box is
+    smaller than the rank's nodes on most steps."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_BAND, f"pressure.solver={solver}"])
+    sims = [Simulation(case, comm), Simulation(case, comm)]
+    skipped = steps = 0
+    while sims[0].loop.t < 0.2:
+        sims[1].solver._full_pass = True  # the reference: every face, every step
+        for sim in sims:
+            advance(sim, 1)
+        steps += 1
+        g = sims[0].grid
+        box = sims[0].solver._active_nodes(g.owned_nodes)
+        skipped += box.shape[0] * box.shape[1] < g.owned_nodes.shape[0] * g.owned_nodes.shape[1]
+    fast, full = (s.parts.as_dict() for s in sims)
+    for key in ("x", "y", "u", "v", "p"):
+        assert np.array_equal(fast[key], full[key]), key
+    states = [s.grid.owned_view(s.grid.state_global, N_STATE_FIELDS) for s in sims]
+    assert np.array_equal(states[0], states[1])
+    skipped = comm.allreduce(skipped)
+    print(f"{solver}: {steps} steps; active box smaller than the nodes on {skipped} "
+          f"(rank-steps)")
+    assert skipped > steps // 2
+    for sim in sims:
+        sim.destroy()

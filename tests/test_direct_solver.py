@@ -42,7 +42,7 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
             # the KSP reads the options when it is created (with a band: at its first solve)
             push_options((), name)
             solver = PressureSolver(g, ph.rho0, even_split=even, band=band,
-                                    light=light)
+                                    light=light, solver=name)
             solver.update_band(acc)
             solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0, st.noslip)
             solver.assemble(dt)

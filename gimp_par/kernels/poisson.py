@@ -89,8 +89,13 @@ def face_velocities(
     noslip: np.ndarray,
     obstacles: np.ndarray,
     faces: np.ndarray,
+    jl0: int = 0,
+    jl1: int = -1,
+    il0: int = 0,
+    il1: int = -1,
 ) -> None:
-    """Face densities, velocities after P2G and intermediate velocities v* (local array).
+    """Face densities, velocities after P2G and intermediate velocities v* (local array),
+    on the local nodes `[jl0, jl1) x [il0, il1)` (-1: to the end of the array).
 
     obstacles: (n, 4) int64 rows [i0, i1, j0, j1) of solid cells; their faces are walls.
 
@@ -103,9 +108,9 @@ def face_velocities(
     gny, gnx = acc.shape[0], acc.shape[1]
     h2 = h * h
     has_obstacles = obstacles.shape[0] > 0
-    for jl in range(gny):
+    for jl in range(jl0, gny if jl1 < 0 else jl1):
         j = gj0 + jl
-        for il in range(gnx):
+        for il in range(il0, gnx if il1 < 0 else il1):
             i = gi0 + il
             # ---- u face (i, j)
             if i <= nxc and j < nyc:
@@ -237,10 +242,8 @@ def assemble(
     faces: np.ndarray,
     gi0: int,
     gj0: int,
-    ci0: int,
-    ci1: int,
-    cj0: int,
-    cj1: int,
+    cells_i: np.ndarray,
+    cells_j: np.ndarray,
     nxc: int,
     nyc: int,
     h: float,
@@ -255,107 +258,114 @@ def assemble(
     gy: float,
     values: np.ndarray,
     rhs: np.ndarray,
-) -> None:
-    """Matrix values (CSR order S, W, C, E, N over existing neighbours) and right-hand side.
+) -> int:
+    """Matrix values and right-hand side (Pa) of the rows of the cells
+    (cells_i[k], cells_j[k]), in that order; values dimensionless.
 
-    Rows are the owned cells `[ci0, ci1) x [cj0, cj1)` in row-major order (j outer),
-    matching `pressure.csr_pattern`. Units: values dimensionless, rhs Pa. banded: read
-    FA_HELD (also on the ring of cells around the rows) and hold those cells at
-    `eps_rho (ref + gx x + gy y)` (Pa; eps_rho kg/m^3, ref m^2/s^2, g m/s^2).
+    Without a band the entries are S, W, C, E, N over the neighbours that exist (the
+    pattern of `pressure._coo_pattern`, rows the owned cells in row-major order). banded:
+    read FA_HELD (also on the ring of cells around the rows); the listed cells are the
+    band's solved cells, their held neighbours (at `eps_rho (ref + gx x + gy y)`,
+    eps_rho kg/m^3, ref m^2/s^2, g m/s^2) move to the right-hand side and have no entry
+    (the pattern of `pressure._build_block`). Returns the number of listed cells that are
+    flagged held (0 unless the list and the flags disagree).
     """
     pos = 0
-    row = 0
+    wrong = 0
     scale = rho0 * h / dt
-    for j in range(cj0, cj1):
+    for row in range(cells_i.size):
+        i = cells_i[row]
+        j = cells_j[row]
         jl = j - gj0
-        for i in range(ci0, ci1):
-            il = i - gi0
-            kw = rho0 / faces[jl, il, FA_RHO_U]
-            ke = rho0 / faces[jl, il + 1, FA_RHO_U]
-            ks = rho0 / faces[jl, il, FA_RHO_V]
-            kn = rho0 / faces[jl + 1, il, FA_RHO_V]
-            solid = False
-            if obstacles.shape[0] > 0:
-                # faces at an obstacle carry no flux; a solid cell's row is p = 0
-                solid = cell_is_solid(i, j, obstacles)
-                if u_face_solid(i, j, obstacles):
-                    kw = 0.0
-                if u_face_solid(i + 1, j, obstacles):
-                    ke = 0.0
-                if v_face_solid(i, j, obstacles):
-                    ks = 0.0
-                if v_face_solid(i, j + 1, obstacles):
-                    kn = 0.0
-            held = banded and faces[jl, il, FA_HELD] > 0.5
-            if held:
-                # p_c = p_h: a row with its diagonal only (the solve drops it)
-                kw = ke = ks = kn = 0.0
-            # the matrix entry of each neighbour: -k, or 0 for a held neighbour, whose
-            # k_f p_h moves to the right-hand side (the zero stays in the pattern)
-            ow, oe, os_, on = kw, ke, ks, kn
-            shift = 0.0  # Pa
-            if banded and not held:
-                xc = (i + 0.5) * h
-                yc = (j + 0.5) * h
-                if i > 0 and faces[jl, il - 1, FA_HELD] > 0.5:
-                    shift += kw * eps_rho * (ref + gx * (xc - h) + gy * yc)
-                    ow = 0.0
-                if i < nxc - 1 and faces[jl, il + 1, FA_HELD] > 0.5:
-                    shift += ke * eps_rho * (ref + gx * (xc + h) + gy * yc)
-                    oe = 0.0
-                if j > 0 and faces[jl - 1, il, FA_HELD] > 0.5:
-                    shift += ks * eps_rho * (ref + gx * xc + gy * (yc - h))
-                    os_ = 0.0
-                if j < nyc - 1 and faces[jl + 1, il, FA_HELD] > 0.5:
-                    shift += kn * eps_rho * (ref + gx * xc + gy * (yc + h))
-                    on = 0.0
-            diag = 0.0
-            # south
-            if j > 0:
-                values[pos] = -os_
-                pos += 1
-                diag += ks
-            elif bkind[2, i] == 0:
-                diag += 2.0 * ks
-            # west
-            if i > 0:
-                values[pos] = -ow
-                pos += 1
-                diag += kw
-            elif bkind[0, j] == 0:
-                diag += 2.0 * kw
-            cpos = pos
+        il = i - gi0
+        kw = rho0 / faces[jl, il, FA_RHO_U]
+        ke = rho0 / faces[jl, il + 1, FA_RHO_U]
+        ks = rho0 / faces[jl, il, FA_RHO_V]
+        kn = rho0 / faces[jl + 1, il, FA_RHO_V]
+        solid = False
+        if obstacles.shape[0] > 0:
+            # faces at an obstacle carry no flux; a solid cell's row is p = 0
+            solid = cell_is_solid(i, j, obstacles)
+            if u_face_solid(i, j, obstacles):
+                kw = 0.0
+            if u_face_solid(i + 1, j, obstacles):
+                ke = 0.0
+            if v_face_solid(i, j, obstacles):
+                ks = 0.0
+            if v_face_solid(i, j + 1, obstacles):
+                kn = 0.0
+        # the neighbours' entries, -k; a held neighbour has none: its k_f p_h moves to
+        # the right-hand side
+        has_s = j > 0
+        has_w = i > 0
+        has_e = i < nxc - 1
+        has_n = j < nyc - 1
+        shift = 0.0  # Pa
+        if banded:
+            if faces[jl, il, FA_HELD] > 0.5:
+                wrong += 1
+            xc = (i + 0.5) * h
+            yc = (j + 0.5) * h
+            if has_w and faces[jl, il - 1, FA_HELD] > 0.5:
+                shift += kw * eps_rho * (ref + gx * (xc - h) + gy * yc)
+                has_w = False
+            if has_e and faces[jl, il + 1, FA_HELD] > 0.5:
+                shift += ke * eps_rho * (ref + gx * (xc + h) + gy * yc)
+                has_e = False
+            if has_s and faces[jl - 1, il, FA_HELD] > 0.5:
+                shift += ks * eps_rho * (ref + gx * xc + gy * (yc - h))
+                has_s = False
+            if has_n and faces[jl + 1, il, FA_HELD] > 0.5:
+                shift += kn * eps_rho * (ref + gx * xc + gy * (yc + h))
+                has_n = False
+        diag = 0.0
+        # south
+        if j > 0:
+            diag += ks
+        elif bkind[2, i] == 0:  # open boundary face: p = 0 on the boundary, k doubled
+            diag += 2.0 * ks
+        if has_s:
+            values[pos] = -ks
             pos += 1
-            # east
-            if i < nxc - 1:
-                values[pos] = -oe
-                pos += 1
-                diag += ke
-            elif bkind[1, j] == 0:
-                diag += 2.0 * ke
-            # north
-            if j < nyc - 1:
-                values[pos] = -on
-                pos += 1
-                diag += kn
-            elif bkind[3, i] == 0:
-                diag += 2.0 * kn
-            if solid:
-                values[cpos] = 1.0
-                rhs[row] = 0.0
-            elif held:
-                values[cpos] = 1.0
-                rhs[row] = eps_rho * (ref + gx * (i + 0.5) * h + gy * (j + 0.5) * h)
-            else:
-                values[cpos] = diag
-                div = (
-                    faces[jl, il + 1, FA_USTAR]
-                    - faces[jl, il, FA_USTAR]
-                    + faces[jl + 1, il, FA_VSTAR]
-                    - faces[jl, il, FA_VSTAR]
-                )
-                rhs[row] = -scale * div + shift
-            row += 1
+        # west
+        if i > 0:
+            diag += kw
+        elif bkind[0, j] == 0:
+            diag += 2.0 * kw
+        if has_w:
+            values[pos] = -kw
+            pos += 1
+        cpos = pos
+        pos += 1
+        # east
+        if i < nxc - 1:
+            diag += ke
+        elif bkind[1, j] == 0:
+            diag += 2.0 * ke
+        if has_e:
+            values[pos] = -ke
+            pos += 1
+        # north
+        if j < nyc - 1:
+            diag += kn
+        elif bkind[3, i] == 0:
+            diag += 2.0 * kn
+        if has_n:
+            values[pos] = -kn
+            pos += 1
+        if solid:
+            values[cpos] = 1.0
+            rhs[row] = 0.0
+        else:
+            values[cpos] = diag
+            div = (
+                faces[jl, il + 1, FA_USTAR]
+                - faces[jl, il, FA_USTAR]
+                + faces[jl + 1, il, FA_VSTAR]
+                - faces[jl, il, FA_VSTAR]
+            )
+            rhs[row] = -scale * div + shift
+    return wrong
 
 
 @nb.njit(cache=True, error_model="numpy")
