@@ -60,6 +60,7 @@ __all__ = [
 
 # error_model="numpy": no ZeroDivisionError branch in the loops (the divisors are h, l)
 _jit = numba.njit(cache=True, fastmath=False, error_model="numpy")
+_jit_inline = numba.njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 
 
 # ----------------------------------------------------------------------------------
@@ -142,7 +143,7 @@ def _s_triple(q, off, r):
 # ----------------------------------------------------------------------------------
 # P2G
 # ----------------------------------------------------------------------------------
-@_jit
+@_jit_inline
 def _scatter2x2(acc, fa, va, fb, vb, two, i0, j0, wx0, wx1, wy0, wy1,
                 imax, jmax, gi0, gj0, gnx, gny):
     """Add va*w to acc[..., fa] (and vb*w to acc[..., fb] if two) on 2 x 2 points.
@@ -230,7 +231,7 @@ def p2g(x, y, u, v, mass, n, h, l, gi0, gj0, nxc, nyc, acc):
 # ----------------------------------------------------------------------------------
 # G2P
 # ----------------------------------------------------------------------------------
-@_jit
+@_jit_inline
 def _gather3x3(state, fold, fnew, fw, star, fstar, i0, j0, sx, sy, imax, jmax, gi0, gj0,
                gnx, gny):
     """Sums over the 3 x 3 points around (i0, j0) (offsets -1..1) of the included

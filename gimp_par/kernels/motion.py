@@ -19,7 +19,9 @@ def _ramp(d: float, half_width: float, ramp_width: float, beta: float) -> float:
     return 1.0 - (1.0 - beta) * s
 
 
-@nb.njit(cache=True)
+# helpers called per particle with array arguments are inlined (numba IR): a call costs
+# more than their work (the arrays' reference counts; 2.2x on P2G, kernels/gimp.py)
+@nb.njit(cache=True, inline="always")
 def side_faces(x: float, y: float, bkind: np.ndarray, lx: float, ly: float, h: float
                ) -> tuple[int, int, int, int]:
     """Kinds (1 = prescribed velocity, 0 = open; gimp_par/boundary.py) of the left,
@@ -31,7 +33,7 @@ def side_faces(x: float, y: float, bkind: np.ndarray, lx: float, ly: float, h: f
     return bkind[0, kj], bkind[1, kj], bkind[2, ki], bkind[3, ki]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def component_wall_distances(
     x: float, y: float, bkind: np.ndarray, noslip: np.ndarray, lx: float, ly: float,
     h: float,

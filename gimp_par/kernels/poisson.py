@@ -36,7 +36,7 @@ FA_RHO_U, FA_USTAR, FA_UOLD, FA_UW, FA_RHO_V, FA_VSTAR, FA_VOLD, FA_VW, FA_HELD 
 N_FACE_FIELDS = 9
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def cell_is_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     """Whether cell (i, j) lies in one of the obstacles (rows [i0, i1, j0, j1) in cells)."""
     for k in range(obstacles.shape[0]):
@@ -45,13 +45,13 @@ def cell_is_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     return False
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def u_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     """The u face (i, j), between cells (i-1, j) and (i, j), touches an obstacle."""
     return cell_is_solid(i - 1, j, obstacles) or cell_is_solid(i, j, obstacles)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def v_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
     """The v face (i, j), between cells (i, j-1) and (i, j), touches an obstacle."""
     return cell_is_solid(i, j - 1, obstacles) or cell_is_solid(i, j, obstacles)
@@ -220,7 +220,7 @@ def face_velocities(
                 faces[jl, il, FA_VW] = 0.0
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def prev_mix(
     acc: np.ndarray,
     prev: np.ndarray,

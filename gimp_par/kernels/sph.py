@@ -243,7 +243,7 @@ def _dwdr_over_r(rr, inv_hs, r2floor):
     return (-5.0 * t3 * t3 + 30.0 * t2 * t2 - 75.0 * t1 * t1) * inv_r
 
 
-@numba.njit(**_VECTOR)
+@numba.njit(**_VECTOR, inline="always")
 def _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, mx, cx, my, cy,
                rho0, gx, gy):
     """sum_b (p_a + p_b') D(q_b') V_b (x_a - x_b') / r_b' over the images
@@ -264,7 +264,7 @@ def _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, mx, cx, my, 
     return sx, sy
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _row_min(xa, ya, lo, hi, xs, ys, skip):
     """Smallest squared distance (m^2) from (xa, ya) to the sorted copies [lo, hi) but
     index `skip` (the particle itself); min() without a branch on the distances."""
@@ -280,7 +280,7 @@ def _row_min(xa, ya, lo, hi, xs, ys, skip):
     return best
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(**_VECTOR, inline="always")
 def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
                     r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy):
     """The image row sums over the 3 x 3 bins around the point (qx, qy) (m)."""
