@@ -267,6 +267,8 @@ def run_benchmark(
                 "band_builds = steps that rebuilt the band, its sub-matrix and a fresh "
                 "preconditioner",
             },
+            # pressure.solver = "direct": the ordering each factorisation pattern got
+            "direct_orderings": dict(sim.solver.orderings),
             "energy": {
                 "start_j_per_m": energy0,
                 "end_j_per_m": energy1,
@@ -332,6 +334,10 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"pressure band {u['band_cells']} cells: {u['mean']:.0f} of "
                      f"{u['of_cells']} cells solved on average, {u['band_builds']} builds "
                      f"in {r['steps']} steps")
+    if r.get("direct_orderings"):
+        lines.append("direct solve: fill-reducing ordering per block pattern (since the last "
+                     "re-split): " + ", ".join(f"{k} {v}" for k, v in
+                                               sorted(r["direct_orderings"].items())))
     lines.append(
         f"peak RSS max {m['peak_rss_mib_max']:.1f} MiB/rank (per rank "
         + ", ".join(f"{x:.1f}" for x in m["peak_rss_mib_per_rank"])

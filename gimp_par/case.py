@@ -561,8 +561,7 @@ PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
 PETSC_DIRECT = (("ksp_type", "richardson"), ("ksp_max_it", "2"),
                 ("ksp_norm_type", "unpreconditioned"), ("ksp_rtol", "1e-8"),
                 ("ksp_initial_guess_nonzero", "false"),
-                ("pc_type", "redundant"), ("redundant_pc_type", "cholesky"),
-                ("redundant_pc_factor_mat_ordering_type", "nd"))
+                ("pc_type", "cholesky"), ("pc_factor_mat_ordering_type", "nd"))
 PRESSURE_SOLVERS = {"gamg": PETSC_DEFAULTS, "direct": PETSC_DIRECT}
 PETSC_PREFIX = "pressure_"
 
@@ -772,8 +771,11 @@ SCHEMA: tuple[Table, ...] = (
         Key("solver", STR, "gamg", "The KSP's default options: \"gamg\" = CG + GAMG ("
             + ", ".join(f"{k}={v}" for k, v in PETSC_DEFAULTS) + "), for any size; "
             "\"direct\" = a sparse Cholesky factorisation of the whole system on every "
-            "rank, applied once, its residual checked (" + ", ".join(
-                f"{k}={v}" for k, v in PETSC_DIRECT) + "), faster below about 10^4 "
+            "rank (assembled there from one all-gather of the ranks' rows), applied once, "
+            "its residual checked (" + ", ".join(
+                f"{k}={v}" for k, v in PETSC_DIRECT) + "; the ordering is nd or qmd, "
+            "whichever fills the factor less, unless the options name one), faster below "
+            "about 10^4 "
             "unknowns (a small tank, or the pressure band of the paper's case), slower "
             "above (its set-up grows like n^1.5; docs/performance.md); needs an open side "
             "or an outflow. `petsc_options` override either.",

@@ -61,6 +61,16 @@ class SolveStats:
 
 
 _pushed: set[str] = set()
+_user: set[str] = set()  # option names (without the prefix) the case or command line set
+# the direct solver's candidate fill-reducing orderings, and the option that names one
+ORDERINGS = ("nd", "qmd")
+ORDERING_OPTION = "pc_factor_mat_ordering_type"
+
+
+def user_options() -> set[str]:
+    """The pressure options (names without the prefix) the case file or the command line
+    set, as of the last push_options."""
+    return set(_user)
 
 
 def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg") -> None:
@@ -75,6 +85,9 @@ def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg"
         opts.delValue(name)
     from_cli = {n for n in opts.getAll() if n.startswith(PREFIX)}
     _pushed.clear()
+    _user.clear()
+    _user.update(n[len(PREFIX):] for n in from_cli)
+    _user.update(k for k, _ in case_options)
     merged = dict(PRESSURE_SOLVERS[solver])
     merged.update(dict(case_options))
     for key, value in merged.items():
@@ -97,9 +110,12 @@ class PressureSolver:
                  solver: str = "gamg") -> None:
         self.grid = grid
         self.rho0 = rho0
-        # the band's block under the direct solver is replicated: every rank factors the
-        # whole block itself (as PCREDUNDANT would), from one all-gather of its values
-        self.replicated = bool(band) and solver == "direct"
+        # the solve's rows: the band's block, or with the direct solver every cell as one
+        # block; under the direct solver the block is replicated: every rank factors all
+        # of it itself (as PCREDUNDANT would), from one all-gather of the ranks' values
+        self.replicated = solver == "direct"
+        self.blocked = bool(band) or self.replicated
+        self.orderings: dict[str, int] = {}  # the direct solver's choices, per ordering
         if band and light is None:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
         self.band = PressureBand(grid, band) if band else None
@@ -108,7 +124,7 @@ class PressureSolver:
         self._own_cda = None
         # with a band the block is assembled where the grid's cells are (its rows stay on
         # the rank that assembles them): no split of the solve's own
-        if even_split and not band and grid.comm.Get_size() > 1:
+        if even_split and not self.blocked and grid.comm.Get_size() > 1:
             even = PETSc.DMDA().create(
                 dim=2, dof=1, sizes=(grid.nxc, grid.nyc), proc_sizes=grid.proc_sizes,
                 stencil_type=PETSc.DMDA.StencilType.STAR, stencil_width=1,
@@ -174,7 +190,7 @@ class PressureSolver:
         self._rebuilt = False  # the block was built since the last solve
         self._full_pass = True  # compute_faces and project cover every face this step
         self.ksp: PETSc.KSP | None = None
-        if self.band is None:
+        if not self.blocked:
             # the owned cells in row-major order (j outer): the rows
             jj, ii = np.meshgrid(np.arange(self.owned_cells.j0, self.owned_cells.j1),
                                  np.arange(self.owned_cells.i0, self.owned_cells.i1),
@@ -295,7 +311,7 @@ class PressureSolver:
         block's, rebuilt first if the band was)."""
         g = self.grid
         gi0, gj0 = g.origin
-        if self.band is not None:
+        if self.blocked:
             if self._band_changed or not self._block:
                 self._build_block()
             blk = self._block
@@ -340,13 +356,15 @@ class PressureSolver:
         run stop. With a band both solve the band's (symmetric) block.
         """
         rebuilt = False
-        if self.band is not None:
+        if self.blocked:
             blk = self._block
             b, x, guess = blk["b"], blk["x"], blk["guess"]
             rebuilt, self._rebuilt = self._rebuilt, False
             if self.A.getSize()[0] == 0:  # no mass anywhere: every cell is held
                 return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL),
                                   rebuilt=rebuilt)
+            if rebuilt and self.replicated:
+                self._choose_ordering()
         else:
             b, x, guess = self.b, self.x, self.x_guess
             if self.fresh_setup_next:
@@ -365,7 +383,7 @@ class PressureSolver:
                            rebuilt=rebuilt)
         if stats.reason < 0:
             stats = self._solve_fallback(stats, b, x, guess)
-        if self.band is not None:
+        if self.blocked:
             mine = x.getArray(readonly=True)
             if self.replicated:
                 mine = mine[self._row_start:self._row_start + self._band_rows.size]
@@ -465,6 +483,38 @@ class PressureSolver:
         self.ksp = self._new_ksp(A)
         self._band_changed = False
         self._rebuilt = True
+
+    def _choose_ordering(self) -> None:
+        """A fresh direct KSP factored with the fill-reducing ordering, of ORDERINGS, whose
+        factor has the fewest nonzeros (the first on a tie; deterministic: it depends on
+        the block's pattern only), unless the options name an ordering or another
+        preconditioner. Nested dissection wins on a compact block, quotient minimum degree
+        on a thin spread one, whose factorisation it makes about 15% cheaper
+        (docs/performance.md, seventh session). Called at the first solve after a build,
+        when the values are assembled (its factorisation serves that solve)."""
+        candidates = ORDERINGS if ORDERING_OPTION not in user_options() else (None,)
+        best: tuple[float, PETSc.KSP, str] | None = None
+        for ordering in candidates:
+            ksp = self._new_ksp(self.A)
+            pc = ksp.getPC()
+            if pc.getType() not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU):
+                self.ksp.destroy()
+                self.ksp = ksp
+                return
+            if ordering is not None:
+                pc.setFactorOrdering(ordering)
+            ksp.setUp()
+            fill = pc.getFactorMatrix().getInfo()["nz_used"]
+            if best is None or fill < best[0]:
+                if best is not None:
+                    best[1].destroy()
+                best = (fill, ksp, ordering or "from the options")
+            else:
+                ksp.destroy()
+        assert best is not None
+        self.ksp.destroy()
+        self.ksp = best[1]
+        self.orderings[best[2]] = self.orderings.get(best[2], 0) + 1
 
     def _replicated_block(self, comm: MPI.Comm, coo_rows: np.ndarray, coo_cols: np.ndarray,
                           n: int) -> PETSc.Mat:

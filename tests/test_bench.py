@@ -120,9 +120,12 @@ def test_direct_solver_is_reported(comm: MPI.Comm) -> None:
     r = bench.run_benchmark(case, comm, steps=3, warmup=1)
     assert r["pressure_solver"] == "direct"
     assert r["ksp_iterations"]["max"] == 1 and r["ksp_iterations"]["min"] == 1
-    assert r["petsc_options"]["pressure_pc_type"] == "redundant"
+    assert r["petsc_options"]["pressure_pc_type"] == "cholesky"
+    assert sum(r["direct_orderings"].values()) >= 1
+    assert set(r["direct_orderings"]) <= {"nd", "qmd"}
     table = bench.format_table(r)
     assert "solve: factorisation" in table and "GAMG set-up" not in table
+    assert "fill-reducing ordering" in table
 
 
 @pytest.mark.parametrize(

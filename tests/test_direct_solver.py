@@ -77,3 +77,41 @@ def test_solver_key() -> None:
     with pytest.raises(CaseError) as e:
         load_case(ROOT / "cases/free_fall.toml", ["pressure.solver=direct"])
     assert e.value.key == "pressure.solver" and "closed" in str(e.value)
+
+
+def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) -> None:
+    """At each block build the direct solver factors with nd and qmd and keeps the factor
+    with fewer nonzeros; an ordering named in the options is used as it is."""
+    from petsc4py import PETSc
+
+    from gimp_par.pressure import ORDERINGS
+
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE, "pressure.solver=direct", "method.pressure_band=3"])
+    sim = Simulation(case, comm)
+    while sim.loop.t < 0.1:
+        advance(sim, 1)
+    solver = sim.solver
+    assert sum(solver.orderings.values()) >= 1 and set(solver.orderings) <= set(ORDERINGS)
+    kept = solver.ksp.getPC().getFactorMatrix().getInfo()["nz_used"]
+    fills = {}
+    for ordering in ORDERINGS:
+        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+        ksp.setOperators(solver.A)
+        ksp.setType("preonly")
+        ksp.getPC().setType("cholesky")
+        ksp.getPC().setFactorOrdering(ordering)
+        ksp.setUp()
+        fills[ordering] = ksp.getPC().getFactorMatrix().getInfo()["nz_used"]
+        ksp.destroy()
+    print(f"factor nonzeros {fills}, kept {kept}; choices {solver.orderings}")
+    assert kept == min(fills.values())
+    sim.destroy()
+    named = load_case(ROOT / "cases/dam_break_cfl.toml",
+                      [*COARSE, "pressure.solver=direct", "method.pressure_band=3",
+                       "pressure.petsc_options.pc_factor_mat_ordering_type=rcm"])
+    sim = Simulation(named, comm)
+    advance(sim, 3)
+    assert set(sim.solver.orderings) == {"from the options"}
+    sim.destroy()
+    push_options(case.pressure.petsc_options, case.pressure.solver)
