@@ -16,7 +16,7 @@ import numpy as np
 from mpi4py import MPI
 
 from gimp_par.grid import Grid
-from gimp_par.kernels.motion import compact, particle_owners
+from gimp_par.kernels.motion import compact, pack_near_box, particle_owners
 
 FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol")
 INT_FIELDS = ("gid", "mat")
@@ -204,8 +204,10 @@ class Exchanger:
         self._edges_y = np.asarray(grid.cell_ranges_y, np.int64)
         self._owner = np.zeros(0, np.int64)
         # ghost copies: owned first, then ghosts, for the SPH kernel
-        self.ghost = {k: np.zeros(0) for k in GHOST_FIELDS}
         self.n_ghost = 0
+        # reused buffers: the rows packed for each neighbour, and owned + ghost copies
+        self._pack: list[np.ndarray] = []
+        self._all = {k: np.zeros(0) for k in GHOST_FIELDS}
 
     def _exchange(
         self, out_f: list[np.ndarray], out_i: list[np.ndarray] | None
@@ -276,21 +278,28 @@ class Exchanger:
     def exchange_ghosts(self, parts: Particles, radius: float) -> dict[str, np.ndarray]:
         """Owned particles followed by the neighbours' particles within `radius` of our cells.
 
-        Returns arrays x, y, p, vol of length n_owned + n_ghost; sets `self.n_ghost`.
+        Returns arrays x, y, p, vol of length n_owned + n_ghost (views of buffers this
+        exchanger reuses: valid until its next call); sets `self.n_ghost`.
         """
-        h = self.grid.h
+        h, n = self.grid.h, parts.n
         out_f = []
-        for box in self.neighbour_boxes:
-            dx = np.maximum(np.maximum(box.i0 * h - parts.x, parts.x - box.i1 * h), 0.0)
-            dy = np.maximum(np.maximum(box.j0 * h - parts.y, parts.y - box.j1 * h), 0.0)
-            sel = np.flatnonzero(dx * dx + dy * dy <= radius * radius)
-            out_f.append(np.stack([getattr(parts, k)[sel] for k in GHOST_FIELDS], axis=1))
-        if self.neighbours:
-            in_f, _ = self._exchange(out_f, None)
-            ghosts = np.concatenate(in_f, axis=0) if in_f else np.empty((0, len(GHOST_FIELDS)))
-        else:
-            ghosts = np.empty((0, len(GHOST_FIELDS)))
-        self.n_ghost = ghosts.shape[0]
-        return {
-            k: np.concatenate([getattr(parts, k), ghosts[:, c]]) for c, k in enumerate(GHOST_FIELDS)
-        }
+        if len(self._pack) != len(self.neighbour_boxes) or any(b.shape[0] < n for b in self._pack):
+            self._pack = [np.zeros((n * 5 // 4 + 16, len(GHOST_FIELDS)))
+                          for _ in self.neighbour_boxes]
+        for box, buf in zip(self.neighbour_boxes, self._pack, strict=True):
+            k = pack_near_box(parts.x, parts.y, parts.p, parts.vol, n, box.i0 * h,
+                              box.i1 * h, box.j0 * h, box.j1 * h, radius, buf)
+            out_f.append(buf[:k])
+        in_f = self._exchange(out_f, None)[0] if self.neighbours else []
+        self.n_ghost = sum(a.shape[0] for a in in_f)
+        n_all = n + self.n_ghost
+        if self._all["x"].size < n_all:
+            self._all = {k: np.zeros(n_all * 5 // 4 + 16) for k in GHOST_FIELDS}
+        out = {k: a[:n_all] for k, a in self._all.items()}
+        for c, k in enumerate(GHOST_FIELDS):
+            out[k][:n] = getattr(parts, k)
+            start = n
+            for a in in_f:
+                out[k][start:start + a.shape[0]] = a[:, c]
+                start += a.shape[0]
+        return out

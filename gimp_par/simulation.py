@@ -219,7 +219,10 @@ class Simulation:
     def modelled_terms(self) -> tuple[list[str], list[str]]:
         """What this run computes and what it leaves out (printed at start)."""
         c, ph = self.case, self.physics
-        on, off = ["uGIMP P2G/G2P", "variational pressure projection (CG+GAMG)"], []
+        solve = {"gamg": "CG+GAMG", "direct": "sparse Cholesky"}[c.pressure.solver]
+        if c.method.pressure_band:
+            solve += f", band of {c.method.pressure_band} cells"
+        on, off = ["uGIMP P2G/G2P", f"variational pressure projection ({solve})"], []
         (on if c.has_gravity else off).append("gravity")
         (on if ph.has_viscosity else off).append("viscosity")
         (on if ph.has_sph else off).append("SPH pressure-gradient correction")

@@ -255,6 +255,27 @@ def particle_owners(
 
 
 @nb.njit(cache=True)
+def pack_near_box(x: np.ndarray, y: np.ndarray, p: np.ndarray, vol: np.ndarray, n: int,
+                  bx0: float, bx1: float, by0: float, by1: float, radius: float,
+                  out: np.ndarray) -> int:
+    """Rows (x, y, p, vol) of the particles a < n within `radius` (m) of the box
+    [bx0, bx1] x [by0, by1] (m), in order, into out (>= n rows, 4 columns); returns
+    how many."""
+    r2 = radius * radius
+    k = 0
+    for a in range(n):
+        dx = max(max(bx0 - x[a], x[a] - bx1), 0.0)
+        dy = max(max(by0 - y[a], y[a] - by1), 0.0)
+        if dx * dx + dy * dy <= r2:
+            out[k, 0] = x[a]
+            out[k, 1] = y[a]
+            out[k, 2] = p[a]
+            out[k, 3] = vol[a]
+            k += 1
+    return k
+
+
+@nb.njit(cache=True)
 def compact(a: np.ndarray, keep: np.ndarray, n: int) -> int:
     """Move the entries a[i], i < n, with keep[i] to the front of `a`, in order, in place;
     returns how many were kept."""
