@@ -242,30 +242,3 @@ def move_rows(
         comm.Alltoallv([send, sc, sd, mpitype], [recv, rc, rd, mpitype])
         out.append(recv)
     return out[0], out[1]
-
-
-def even_deal(comm: MPI.Comm, mine: np.ndarray) -> np.ndarray:
-    """Re-deal items over the ranks: with each rank's `mine` concatenated in rank order,
-    rank r receives the r-th of `size` contiguous near-equal slices (one Alltoallv).
-
-    The pressure band's rows (pressure.py) use it: the mass sits on few ranks of the
-    solve's split, and its sub-matrix takes the rows in this layout (order kept).
-    """
-    size, me = comm.Get_size(), comm.Get_rank()
-    if size == 1:
-        return mine.copy()
-    counts = np.asarray(comm.allgather(int(mine.size)), np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    bounds = (int(offsets[-1]) * np.arange(size + 1)) // size
-    lo, hi = offsets[me], offsets[me + 1]
-    send = np.maximum(0, np.minimum(hi, bounds[1:]) - np.maximum(lo, bounds[:-1]))
-    recv = np.maximum(0, np.minimum(offsets[1:], bounds[me + 1])
-                      - np.maximum(offsets[:-1], bounds[me]))
-    out = np.empty(int(recv.sum()), mine.dtype)
-    mine = np.ascontiguousarray(mine)
-    mpi_type = MPI.INT64_T if mine.dtype.itemsize == 8 else MPI.INT32_T
-    sdispl = np.concatenate([[0], np.cumsum(send)[:-1]])
-    rdispl = np.concatenate([[0], np.cumsum(recv)[:-1]])
-    comm.Alltoallv([mine, (send.tolist(), sdispl.tolist()), mpi_type],
-                   [out, (recv.tolist(), rdispl.tolist()), mpi_type])
-    return out

@@ -14,7 +14,7 @@ The band is rebuilt only when the mass comes within 2 cells of its edge: at a bu
 the cells with mass are dilated by d (the band) and by d - 2 (its core), and the next
 build happens when a cell outside the core has mass. So a cell with mass is always at
 least 3 cells from a held cell, beyond every uGIMP support (1.5 cells at one particle
-per cell). Between builds the solve's sub-matrix keeps its pattern, so GAMG reuses its
+per cell). Between builds the solve's block keeps its pattern, so GAMG reuses its
 set-up. The rebuild test depends only on the masses: a run is deterministic, and a
 build forced at each fresh preconditioner set-up (every ALIGN_STEPS steps) makes a
 restart continue like the run it comes from.

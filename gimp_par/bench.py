@@ -264,7 +264,7 @@ def run_benchmark(
                 "of_cells": case.nx_cells * case.ny_cells,
                 "band_builds": sum(b for _, b in solved),
                 "note": "rows the KSP solved per step (all cells without a pressure band); "
-                "band_builds = steps that rebuilt the band, its sub-matrix and a fresh "
+                "band_builds = steps that rebuilt the band, its block and a fresh "
                 "preconditioner",
             },
             # pressure.solver = "direct": the ordering each factorisation pattern got

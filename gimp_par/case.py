@@ -549,10 +549,11 @@ IDENT_PATTERN = r"[A-Za-z0-9_]+"
 PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
                   ("mg_levels_ksp_type", "richardson"), ("mg_levels_pc_type", "sor"),
                   ("mg_levels_ksp_max_it", "1"))
-# `pressure.solver = "direct"`: a sparse Cholesky factorisation (nested-dissection
-# ordering) of the whole system, gathered on every rank (PCREDUNDANT), applied once by
-# Richardson; the true residual is still checked against ksp_rtol (a second application
-# if needed, else the fallback). From a zero initial guess: the last step's pressure
+# `pressure.solver = "direct"`: a sparse Cholesky factorisation of the whole system,
+# gathered on every rank (pressure.py: one all-gather per step; nested dissection or
+# quotient minimum degree, whichever fills the factor less), applied once by Richardson;
+# the true residual is still checked against ksp_rtol (a second application if needed,
+# else the fallback). From a zero initial guess: the last step's pressure
 # buys nothing here, and at a density contrast of 1e8 its residual can exceed the
 # divergence tolerance (1e5 |b|) on a third of the steps (tests/test_extremes.py). Its
 # set-up grows like n^1.5, so it pays only below about 10^4 unknowns (the band of the

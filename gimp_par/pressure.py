@@ -2,8 +2,7 @@
 
 The matrix pattern (5-point, only neighbours that exist) is built once; each step
 refreshes its values and the right-hand side from the face densities and intermediate
-velocities (kernels/poisson.py), solves with CG + GAMG (or, `pressure.solver =
-"direct"`, a redundant sparse Cholesky factorisation) under the options prefix
+velocities (kernels/poisson.py), solves with CG + GAMG under the options prefix
 `pressure_`, and projects the face velocities. The previous pressure is CG's initial
 guess. Case-file PETSc options go under the prefix; the command line wins over them.
 
@@ -18,10 +17,16 @@ With a pressure band (`method.pressure_band = d > 0`, gimp_par/band.py) the cell
 from the mass are held at the light phase's hydrostatic pressure: their rows are the
 identity and the solved rows next to them carry the held pressure on their right-hand
 side, so the matrix stays symmetric and splits into the band's block and the identity.
-The KSP then solves only the band's block, a sub-matrix (MatCreateSubMatrix) whose rows
-are re-dealt evenly over the ranks; it is rebuilt (with a fresh preconditioner) only
-when the band is, and between builds only its values are refreshed, so GAMG reuses its
-set-up as it does for the whole matrix.
+The KSP then solves only the band's block: each rank's solved cells are its rows, in the
+grid's own split (no move to the even one), with a COO pattern built when the band is
+(with a fresh preconditioner); between builds only its values are refreshed, so GAMG
+reuses its set-up as it does for the whole matrix, and compute_faces and project skip
+the faces beyond the band's active box.
+
+`pressure.solver = "direct"`: the block (the band's, or every cell as one block without
+a band) is gathered on every rank by one all-gather of the ranks' values per step and
+factored there by Cholesky on PETSC_COMM_SELF (ordering nd or qmd, whichever fills the
+factor less), applied once by Richardson with its residual checked.
 """
 
 from __future__ import annotations
@@ -57,7 +62,7 @@ class SolveStats:
     reason: int
     fallback: bool = False
     unknowns: int = 0  # rows the KSP solved (all cells, or the band's)
-    rebuilt: bool = False  # the band (and its sub-matrix and preconditioner) was rebuilt
+    rebuilt: bool = False  # the band (and its block and preconditioner) was rebuilt
 
 
 _pushed: set[str] = set()

@@ -1,5 +1,5 @@
-"""The pressure band (method.pressure_band, gimp_par/band.py): kernels, the re-deal of its
-rows, the solve against the whole-tank solve, its invariant, and the case checks.
+"""The pressure band (method.pressure_band, gimp_par/band.py): kernels, the solve against
+the whole-tank solve, its invariant, the faces it skips, and the case checks.
 
 In process, at any rank count.
 """
@@ -13,7 +13,6 @@ import pytest
 from helpers import ROOT, advance, gather_cells, light_phase
 from mpi4py import MPI
 
-from gimp_par.balance import even_deal
 from gimp_par.case import load_case, parse_case
 from gimp_par.errors import CaseError
 from gimp_par.grid import N_STATE_FIELDS
@@ -50,19 +49,6 @@ def test_dilate_matches_the_definition(d: int) -> None:
     outside[0, 0] = 1
     assert not kband.any_outside(inside, core)
     assert kband.any_outside(outside, core)
-
-
-def test_even_deal_keeps_the_order_and_balances(comm: MPI.Comm) -> None:
-    size, me = comm.Get_size(), comm.Get_rank()
-    # all items on the first rank, then a lopsided spread
-    for counts in ([11] + [0] * (size - 1), [3 * (r + 1) ** 2 for r in range(size)]):
-        start = sum(counts[:me])
-        mine = np.arange(start, start + counts[me], dtype=np.int32) * 2
-        got = even_deal(comm, mine)
-        allgot = np.concatenate(comm.allgather(got))
-        assert np.array_equal(allgot, 2 * np.arange(sum(counts)))
-        sizes = comm.allgather(got.size)
-        assert max(sizes) - min(sizes) <= 1, sizes
 
 
 def _light_pressure(sim: Simulation, j0: int, j1: int) -> np.ndarray:
