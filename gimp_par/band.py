@@ -70,6 +70,7 @@ class PressureBand:
         self.builds = 0
         self.built = False
         self.active_box = Box(0, 0, 0, 0)  # cells, set at a build
+        self._flag = np.zeros(1, np.int32)
 
     def _mark_mass(self, acc: np.ndarray) -> None:
         """This rank's owned cells with particle mass (or next to an inflow) into `_mass`."""
@@ -93,8 +94,10 @@ class PressureBand:
         if self.built and not force:
             leaving = kband.any_outside(self._mass, self.core)
             comm = self.grid.comm
-            if comm.Get_size() > 1:
-                leaving = comm.allreduce(leaving, op=MPI.LOR)
+            if comm.Get_size() > 1:  # a buffer all-reduce: no pickling every step
+                self._flag[0] = 1 if leaving else 0
+                comm.Allreduce(MPI.IN_PLACE, self._flag, op=MPI.MAX)
+                leaving = bool(self._flag[0])
             if not leaving:
                 return False
         self._build()
