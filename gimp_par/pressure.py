@@ -47,7 +47,6 @@ from gimp_par.kernels import poisson
 
 # the face fields the assembly reads (moved to the solve's split when it differs)
 ASSEMBLY_FIELDS = (poisson.FA_RHO_U, poisson.FA_USTAR, poisson.FA_RHO_V, poisson.FA_VSTAR)
-BANDED_ASSEMBLY_FIELDS = (*ASSEMBLY_FIELDS, poisson.FA_HELD)
 
 # the case schema documents both (docs/case_schema.md)
 PREFIX = PETSC_PREFIX
@@ -125,7 +124,6 @@ class PressureSolver:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
         self.band = PressureBand(grid, band) if band else None
         self.light = light if light is not None else (0.0, 0.0, 0.0, 0.0)
-        self._assembly_fields = BANDED_ASSEMBLY_FIELDS if band else ASSEMBLY_FIELDS
         self._own_cda = None
         # with a band the block is assembled where the grid's cells are (its rows stay on
         # the rank that assembles them): no split of the solve's own
@@ -152,8 +150,8 @@ class PressureSolver:
             px = len(lx) - 1
             self.rank_cells = [Box(int(lx[r % px]), int(lx[r % px + 1]), int(ly[r // px]),
                                    int(ly[r // px + 1])) for r in range(size)]
-            # faces of the owned cells and their east/north neighbours (nodes i1, j1), and
-            # the ring of cells around them (whether a neighbour is held: FA_HELD)
+            # faces of the owned cells and their east/north neighbours (nodes i1, j1), in
+            # the box of the cells and one ring around them
             node_boxes = [grid.rank_node_box(r) for r in range(size)]
             face_boxes = [Box(max(b.i0 - 1, 0), b.i1 + 1, max(b.j0 - 1, 0), b.j1 + 1)
                           for b in self.rank_cells]
@@ -168,9 +166,8 @@ class PressureSolver:
             fb = face_boxes[grid.comm.Get_rank()]
             self._face_origin = (fb.i0, fb.j0)
             self._solve_faces = np.ones((*fb.shape, poisson.N_FACE_FIELDS))
-            self._solve_faces[..., poisson.FA_HELD] = 0.0
             self._face_move = balance.BoxMove(grid.comm, node_boxes, face_boxes,
-                                              (len(self._assembly_fields),))
+                                              (len(ASSEMBLY_FIELDS),))
             self._pres_move = balance.BoxMove(grid.comm, self.rank_cells, pres_boxes)
             self._pres = np.empty(self._pres_move.shape)
         else:
@@ -342,7 +339,7 @@ class PressureSolver:
         if self.decoupled:
             # the faces the solve's rows read, from the ranks owning them in the grid
             faces = self._face_move.run(self.faces[g.own_slice], self._solve_faces,
-                                        self._assembly_fields)
+                                        ASSEMBLY_FIELDS)
             gi0, gj0 = self._face_origin
         poisson.assemble(faces, gi0, gj0, *self._cells, g.nxc, g.nyc, g.h, dt, self.rho0,
                          g.bkind, g.obstacles, False, *self.light, self.values,
@@ -485,7 +482,8 @@ class PressureSolver:
         self.A = A
         self._band_rows = rows
         self._band_cells = (np.ascontiguousarray(ii, np.int64), np.ascontiguousarray(jj, np.int64))
-        self.ksp = self._new_ksp(A)
+        # the direct solver's KSP comes at the first solve (_choose_ordering)
+        self.ksp = None if self.replicated else self._new_ksp(A)
         self._band_changed = False
         self._rebuilt = True
 
@@ -503,7 +501,6 @@ class PressureSolver:
             ksp = self._new_ksp(self.A)
             pc = ksp.getPC()
             if pc.getType() not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU):
-                self.ksp.destroy()
                 self.ksp = ksp
                 return
             if ordering is not None:
@@ -517,7 +514,6 @@ class PressureSolver:
             else:
                 ksp.destroy()
         assert best is not None
-        self.ksp.destroy()
         self.ksp = best[1]
         self.orderings[best[2]] = self.orderings.get(best[2], 0) + 1
 
