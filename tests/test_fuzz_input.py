@@ -123,6 +123,7 @@ MPIEXEC = shutil.which("mpiexec.mpich") or shutil.which("mpiexec")
 @given(st.lists(st.tuples(st.sampled_from(PATHS), VALUES), min_size=1, max_size=2))
 def test_command_line_bad_input_exits_2_with_one_line(tmp_path_factory, nranks, mutations):
     overrides = [f"{k}={_toml_literal(v)}" for k, v in mutations]
+    assume(not any("\x00" in o for o in overrides))  # no command line carries a NUL
     result = _outcome(BASE_TEXT, overrides)
     assume(isinstance(result, CaseError))  # valid cases run elsewhere (and may be large)
     out = tmp_path_factory.mktemp("fuzz") / "run"
