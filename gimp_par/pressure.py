@@ -424,6 +424,10 @@ class PressureSolver:
             obj.destroy()
         if self.ksp is not None:
             self.ksp.destroy()
+        if self._fallback_ksp is not None:
+            # it was set up for the old block, whose size the new one need not have
+            self._fallback_ksp.destroy()
+            self._fallback_ksp = None
         g, c, ring = self.grid, self.owned_cells, self.cell_ghost
         comm = g.comm
         gi0, gj0 = g.origin

@@ -194,3 +194,27 @@ def test_faces_beyond_the_active_box_need_no_pass(comm: MPI.Comm, solver: str) -
     assert skipped > steps // 2
     for sim in sims:
         sim.destroy()
+
+
+@pytest.mark.parametrize("solver", ["gamg", "direct"])
+def test_fallback_follows_the_block_through_band_builds(comm: MPI.Comm, solver: str) -> None:
+    """With the main KSP failing on every step (one CG + Jacobi iteration), every step is
+    solved by the CG + ICC fallback, also after a band build has changed the block's size
+    (the fallback set up for the old block once raised 'Cannot change local size')."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_BAND, f"pressure.solver={solver}",
+                      "pressure.petsc_options.ksp_max_it=1",
+                      "pressure.petsc_options.ksp_type=cg",
+                      "pressure.petsc_options.pc_type=jacobi"])
+    sim = Simulation(case, comm)
+    sizes = set()
+    steps = 0
+    while len(sizes) < 3 and steps < 400:
+        advance(sim, 1)
+        steps += 1
+        sizes.add(sim.solver.A.getSize()[0])
+    print(f"{solver}: {steps} steps, block sizes {sorted(sizes)}, "
+          f"{sim.solver.fallbacks} fallbacks")
+    assert len(sizes) >= 3
+    assert sim.solver.fallbacks == steps
+    sim.destroy()
