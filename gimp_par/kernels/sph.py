@@ -205,15 +205,22 @@ def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
 # The gradient's inner loops run over one row of bins at a time, contiguous in the
 # bin-sorted copies (gather_by_bin), without branches: the quintic's pieces are clipped
 # with max(., 0), so pairs beyond the radius add exactly 0, and a pair at distance 0
-# (the particle itself) adds f * 0 = 0. LLVM then vectorises them (AVX2 here); that needs
-# error_model="numpy" (no ZeroDivisionError branch) and reassociation of the two sums.
-# Measured on 409,600 particles: 1.5-2.1x faster on a lattice, 2.0-2.9x on a lattice
-# jittered by 0.3 spacing, where the branchy loop mispredicted (docs/performance.md).
-# Each pair of real particles is then evaluated once, for both (a bin meets itself, its
+# (the particle itself) adds f * 0 = 0 (error_model="numpy": no ZeroDivisionError
+# branch). Measured on 409,600 particles: 1.5-2.1x faster than a branchy loop on a
+# lattice, 2.0-2.9x on a lattice jittered by 0.3 spacing (docs/performance.md).
+# Each pair of real particles is evaluated once, for both (a bin meets itself, its
 # east neighbour and the row of 3 bins above it): half the kernel evaluations, 1.5x
-# faster than visiting the 3 x 3 bins of every particle (developed dam break, 3,200
-# particles: 0.63 against 0.95 ms; docs/performance.md, seventh session).
+# faster than visiting the 3 x 3 bins of every particle (seventh session). The pair loop
+# is one scalar loop (_SCALAR, no reassociation): its ranges are short, and on an
+# Ice Lake (AVX-512) machine three loops with vectorised sums were 1.65x slower
+# (developed dam break, 3,200 particles: 1.89 against 1.13-1.17 ms; a/h 160 at 4 x 4
+# per cell, the SPH phase 296 against 212 ms; docs/performance.md, eighth session).
+# The wall images' row sums are inlined into it and follow its flags.
 _VECTOR = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz", "arcp"})
+# the same without reassociation: sums stay in order, so LLVM vectorises no loop whose
+# result could then depend on the arrays' addresses (a loop that stores gets a run-time
+# overlap test of its arrays, and its vector and scalar versions sum in different orders)
+_SCALAR = dict(cache=True, error_model="numpy", fastmath={"contract", "nsz", "arcp"})
 
 
 @numba.njit(cache=True)
@@ -300,7 +307,7 @@ def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
     return sx, sy
 
 
-@numba.njit(**_VECTOR)
+@numba.njit(**_SCALAR)
 def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0, y0,
                           ncx, ncy, cell_start, bkind, lx, ly, h, rho0, gx, gy,
                           want_min, acc_x, acc_y, out_gx, out_gy):
@@ -331,11 +338,6 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
     r2max = radius * radius
     r2floor = 1e-24 * r2max
     dmin2 = np.inf
-    # the longest pair range: the rest of a bin and its east neighbour, or a row of 3
-    longest = 0
-    for k in range(ncx * ncy):
-        longest = max(longest, cell_start[k + 1] - cell_start[k])
-    tmp = np.empty(3 * longest + 1)
     for k in range(n_all):
         acc_x[k] = 0.0
         acc_y[k] = 0.0
@@ -360,22 +362,21 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
                 hi = cell_start[up + min(ix + 1, ncx - 1) + 1]
             else:
                 break
-            # three loops, so that the one with the reassociated (vectorised) sums has no
-            # stores: a loop that stores gets a run-time overlap test of its arrays'
-            # addresses from LLVM, and its vector and scalar versions would sum in
-            # different orders, making the result depend on where arrays were allocated
+            # one scalar loop: the pair ranges are short (a bin and its neighbours,
+            # 5-30 particles), too short for vector loops to pay (measured on an AVX-512
+            # CPU: three loops, the sums vectorised, 1.9-2.5 ms for 3,200 particles; this
+            # loop 1.2 ms); its sums are not reassociated, so no vector version with a
+            # run-time test of the arrays' addresses can sum in another order
             for m in range(lo, hi):
                 dx = xa - xs[m]
                 dy = ya - ys[m]
-                tmp[m - lo] = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
-            for m in range(lo, hi):
-                fb = tmp[m - lo] * vs[m]
-                sx += fb * (xa - xs[m])
-                sy += fb * (ya - ys[m])
-            for m in range(lo, hi):
-                fa = tmp[m - lo] * va
-                acc_x[m] -= fa * (xa - xs[m])
-                acc_y[m] -= fa * (ya - ys[m])
+                d = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+                fb = d * vs[m]
+                sx += fb * dx
+                sy += fb * dy
+                fa = d * va
+                acc_x[m] -= fa * dx
+                acc_y[m] -= fa * dy
         acc_x[k] += sx
         acc_y[k] += sy
     for k in range(n_all):
