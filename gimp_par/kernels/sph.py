@@ -24,6 +24,14 @@ from gimp_par.kernels.motion import side_faces
 # singular (det / product of its diagonal, a number in [0, 1] for an SPD matrix).
 LS_DET_TOL = 1.0e-6
 
+# numba options of the loops that vectorise their sums (reassociated; such a loop must
+# not store, see sph_pressure_gradient), and of those that keep them in order
+_VECTOR = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz", "arcp"})
+# the same without reassociation: sums stay in order, so LLVM vectorises no loop whose
+# result could then depend on the arrays' addresses (a loop that stores gets a run-time
+# overlap test of its arrays, and its vector and scalar versions sum in different orders)
+_SCALAR = dict(cache=True, error_model="numpy", fastmath={"contract", "nsz", "arcp"})
+
 
 # --------------------------------------------------------------------------- kernel
 @numba.njit(cache=True)
@@ -81,7 +89,7 @@ def quintic_d2wdr2(r, hs):
 
 
 # ------------------------------------------------------- least-squares pressure
-@numba.njit(cache=True)
+@numba.njit(**_VECTOR)
 def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
     """Particle pressure (Pa) by a weighted linear least-squares fit of cell pressures.
 
@@ -95,6 +103,9 @@ def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
     gny = state.shape[0]
     gnx = state.shape[1]
     hs = radius / 3.0
+    inv_hs = 1.0 / hs
+    sigma = 7.0 / (478.0 * math.pi * hs * hs)
+    inv_r = 1.0 / radius
     r2max = radius * radius
     skipped = 0
     for a in range(n):
@@ -104,6 +115,19 @@ def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
         i_hi = min(int(math.floor((xa + radius) / h - 0.5)), nxc - 1)
         j_lo = max(int(math.ceil((ya - radius) / h - 0.5)), 0)
         j_hi = min(int(math.floor((ya + radius) / h - 0.5)), nyc - 1)
+        if not (i_lo >= gi0 and i_hi < gi0 + gnx and j_lo >= gj0 and j_hi < gj0 + gny):
+            # count the cells within the radius beyond the local array, then leave them out
+            for j in range(j_lo, j_hi + 1):
+                dy = (j + 0.5) * h - ya
+                for i in range(i_lo, i_hi + 1):
+                    dx = (i + 0.5) * h - xa
+                    if (dx * dx + dy * dy < r2max and not (gi0 <= i < gi0 + gnx
+                                                           and gj0 <= j < gj0 + gny)):
+                        skipped += 1
+            i_lo = max(i_lo, gi0)
+            i_hi = min(i_hi, gi0 + gnx - 1)
+            j_lo = max(j_lo, gj0)
+            j_hi = min(j_hi, gj0 + gny - 1)
         # normal matrix in coordinates scaled by radius (dimensionless)
         s00 = 0.0
         s01 = 0.0
@@ -116,31 +140,37 @@ def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
         b2 = 0.0
         for j in range(j_lo, j_hi + 1):
             dy = (j + 0.5) * h - ya
+            ey = dy * inv_r
+            jl = j - gj0
+            # branch-free: the quintic's pieces clipped with max(., 0) are 0 beyond the
+            # radius, a cell without mass gets weight 0, and the loop only loads, so its
+            # reassociated sums vectorise (1.37x faster than the branchy loop here,
+            # docs/performance.md, eighth session)
             for i in range(i_lo, i_hi + 1):
                 dx = (i + 0.5) * h - xa
-                rr = dx * dx + dy * dy
-                if rr >= r2max:
-                    continue
+                q = math.sqrt(dx * dx + dy * dy) * inv_hs
+                t3 = max(3.0 - q, 0.0)
+                t2 = max(2.0 - q, 0.0)
+                t1 = max(1.0 - q, 0.0)
+                t3s = t3 * t3
+                t2s = t2 * t2
+                t1s = t1 * t1
+                w = sigma * (t3s * t3s * t3 - 6.0 * t2s * t2s * t2 + 15.0 * t1s * t1s * t1)
                 il = i - gi0
-                jl = j - gj0
-                if il < 0 or il >= gnx or jl < 0 or jl >= gny:
-                    skipped += 1
-                    continue
-                if not (state[jl, il, S_MC] > 0.0):
-                    continue
-                w = quintic_w(math.sqrt(rr), hs)
+                w = w if state[jl, il, S_MC] > 0.0 else 0.0
                 pc = state[jl, il, S_P]
-                ex = dx / radius
-                ey = dy / radius
+                ex = dx * inv_r
+                wx = w * ex
+                wy = w * ey
                 s00 += w
-                s01 += w * ex
-                s02 += w * ey
-                s11 += w * ex * ex
-                s12 += w * ex * ey
-                s22 += w * ey * ey
+                s01 += wx
+                s02 += wy
+                s11 += wx * ex
+                s12 += wx * ey
+                s22 += wy * ey
                 b0 += w * pc
-                b1 += w * pc * ex
-                b2 += w * pc * ey
+                b1 += wx * pc
+                b2 += wy * pc
         if not (s00 > 0.0):
             out_p[a] = 0.0
             continue
@@ -216,11 +246,6 @@ def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
 # (developed dam break, 3,200 particles: 1.89 against 1.13-1.17 ms; a/h 160 at 4 x 4
 # per cell, the SPH phase 296 against 212 ms; docs/performance.md, eighth session).
 # The wall images' row sums are inlined into it and follow its flags.
-_VECTOR = dict(cache=True, error_model="numpy", fastmath={"reassoc", "contract", "nsz", "arcp"})
-# the same without reassociation: sums stay in order, so LLVM vectorises no loop whose
-# result could then depend on the arrays' addresses (a loop that stores gets a run-time
-# overlap test of its arrays, and its vector and scalar versions sum in different orders)
-_SCALAR = dict(cache=True, error_model="numpy", fastmath={"contract", "nsz", "arcp"})
 
 
 @numba.njit(cache=True)
