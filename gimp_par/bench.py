@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import sys
 import time
@@ -43,6 +44,60 @@ PHASES = (
 )
 BENCH_END_TIME = 1.0e3  # s, time.end of the named cases: the step count ends the run
 BENCH_ENERGY_GROWTH = 0.05  # the simulation's own ENERGY_GROWTH_LIMIT
+
+
+CALIBRATION_ITERATIONS = 2_000_000
+
+
+def _calibration_loop(n: int) -> float:
+    """A fixed scalar loop (sqrt, max, products: the SPH kernels' arithmetic) whose time
+    compares machines; returns its sum so that nothing is optimised away."""
+    total = 0.0
+    for k in range(n):
+        q = math.sqrt((k % 1000) * 9.0e-6)
+        t3 = max(3.0 - q, 0.0)
+        t2 = max(2.0 - q, 0.0)
+        total += t3 * t3 * t3 * t3 * t3 - 6.0 * t2 * t2 * t2 * t2 * t2
+    return total
+
+
+def machine_info(reps: int = 5) -> dict[str, Any]:
+    """What this rank runs on: the CPU's model name (/proc/cpuinfo), the target numba
+    compiles for, the logical CPUs, and the best of `reps` times (ms) of a fixed scalar
+    numba loop of CALIBRATION_ITERATIONS iterations. Benchmark figures taken on different
+    machines compare only after scaling by that time (docs/performance.md)."""
+    import os
+    import platform
+
+    import numba
+    from numba.core import config
+
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    loop = numba.njit(cache=True)(_calibration_loop)
+    loop(10)
+    best = math.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        loop(CALIBRATION_ITERATIONS)
+        best = min(best, time.perf_counter() - t0)
+    import llvmlite.binding as llvm
+
+    return {
+        "cpu": model,
+        "numba_target": config.CPU_NAME or llvm.get_host_cpu_name(),
+        "logical_cpus": os.cpu_count(),
+        "calibration_ms": 1e3 * best,
+        "calibration_note": f"best of {reps} runs of a fixed scalar numba loop of "
+        f"{CALIBRATION_ITERATIONS} iterations (gimp_par.bench._calibration_loop), one per "
+        "rank at once, the maximum over ranks",
+    }
 
 
 def rss_peak_mib() -> float:
@@ -163,6 +218,8 @@ def run_benchmark(
     if baseline_mib is None:
         baseline_mib = rss_peak_mib()
     nranks = comm.Get_size()
+    machine = machine_info()
+    machine["calibration_ms"] = comm.allreduce(machine["calibration_ms"], op=MPI.MAX)
     clock = _EventClock()
     t_build = time.perf_counter()
     sim = Simulation(case, comm, output=None)
@@ -222,6 +279,7 @@ def run_benchmark(
         its_arr = np.asarray(its if its else [0])
         result: dict[str, Any] = {
             "case_name": case.name,
+            "machine": machine,
             "ranks": nranks,
             "steps_requested": steps,
             "steps": done,
@@ -353,6 +411,11 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"energy growth {e['growth']:+.2%} of the energy scale: {verdict}")
     if "split" in r:
         lines.append(f"cell split x {r['split'][0]} y {r['split'][1]}")
+    mc = r.get("machine")
+    if mc is not None:
+        lines.append(f"machine: {mc['cpu']} (numba target {mc['numba_target']}), "
+                     f"{mc['logical_cpus']} logical CPUs; calibration loop "
+                     f"{mc['calibration_ms']:.2f} ms")
     return "\n".join(lines)
 
 

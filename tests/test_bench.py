@@ -82,6 +82,9 @@ def test_main_writes_complete_json(shared_tmp: Path, comm: MPI.Comm) -> None:
         if not path.startswith((".argv", ".energy")):  # energies and their change: signed
             assert value >= 0.0, path
     assert r["energy"]["stable"] and r["energy"]["growth"] <= 0.05
+    # the machine it ran on, with the calibration that compares machines
+    assert r["machine"]["cpu"] and r["machine"]["numba_target"]
+    assert r["machine"]["calibration_ms"] > 0 and r["machine"]["logical_cpus"] >= 1
     # the command-line PETSc option was used, and removed again afterwards
     assert r["petsc_options"]["pressure_ksp_rtol"] == "1e-7"
     assert not PETSc.Options().hasName("pressure_ksp_rtol")
