@@ -154,7 +154,7 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
         on = g.owned_nodes
         dset = f.create_dataset("grid_state", shape=(ny + 1, nx + 1, N_STATE_FIELDS),
                                 dtype=np.float64)
-        _write_slab(dset, (on.j0, on.i0, 0), g.owned_view(g.state_global, N_STATE_FIELDS),
+        _write_slab(dset, (on.j0, on.i0, 0), g.state_owned(),
                     dxpl)
 
     def publish() -> None:
@@ -238,8 +238,7 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
     p.n = 0
     p.append(floats, ints)
     sim.solver.x.setArray(np.ascontiguousarray(block, dtype=np.float64).ravel())
-    g.state_global.setArray(np.ascontiguousarray(state, dtype=np.float64).ravel())
-    g.fill_state_ghosts()
+    g.set_state_owned(state)
     sim.loop = _loop_from_json(meta["loop"], type(sim.loop))
     if not math.isfinite(sim.loop.t):
         raise CaseError("--restart", str(path), "holds a non-finite time")

@@ -5,6 +5,13 @@ of design.md (u face, v face and cell centre under one index) with ghosts wide e
 for the GIMP supports and the SPH pressure fit. Both DMDAs share the process grid, so a
 rank owns cell `(i, j)` exactly when it owns node `(i, j)`. This module owns the grid's
 communication: the reverse scatter-add after P2G and the ghost fills.
+
+The node fields live only in the ghosted local arrays (`p2g_local`, `state_local`): the
+reverse scatter-add and the ghost fill exchange the strips each rank shares with its
+(at most 8) neighbours, planned once from the DMDA's boxes, and never pass over the
+owned part. Through PETSc's global vectors (DMLocalToGlobal, DMGlobalToLocal) they cost
+three passes over the whole local array each: 0.6-0.7 ms of a 5 ms step of the paper's
+dam break on 2 ranks (docs/performance.md, eighth session).
 """
 
 from __future__ import annotations
@@ -127,9 +134,7 @@ class Grid:
         )
         (pgx0, pgx1), (pgy0, pgy1) = self.cda.getGhostRanges()
         self.cell_ghost = Box(pgx0, pgx1, pgy0, pgy1)
-        self.p2g_global = self.p2g_da.createGlobalVec()
         self.p2g_local = self.p2g_da.createLocalVec()
-        self.state_global = self.state_da.createGlobalVec()
         self.state_local = self.state_da.createLocalVec()
         me = comm.Get_rank()
         ri, rj = me % px, me // px
@@ -139,6 +144,9 @@ class Grid:
             for di in (-1, 0, 1)
             if (di or dj) and 0 <= ri + di < px and 0 <= rj + dj < py
         )
+        self._halo = self._plan_halo()
+        self._halo_buffers: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                 np.ndarray]]] = {}
 
     # -- geometry --------------------------------------------------------------------
     @property
@@ -195,31 +203,100 @@ class Grid:
         ny, nx = self.owned_nodes.shape
         return vec.getArray().reshape(ny, nx, dof)
 
+    def state_owned(self) -> np.ndarray:
+        """A copy of the owned nodes' state, (ny, nx, N_STATE_FIELDS)."""
+        return self.local_view(self.state_local, N_STATE_FIELDS)[self.own_slice].copy()
+
+    def set_state_owned(self, state: np.ndarray) -> None:
+        """Set the owned nodes' state ((ny, nx, N_STATE_FIELDS)) and fill the ghosts
+        (collective)."""
+        own = self.local_view(self.state_local, N_STATE_FIELDS)[self.own_slice]
+        own[...] = np.asarray(state, dtype=np.float64).reshape(own.shape)
+        self.fill_state_ghosts()
+
     # -- communication --------------------------------------------------------------
+    def _plan_halo(self) -> list[tuple[int, tuple[slice, slice], tuple[slice, slice]]]:
+        """Per neighbour rank r (ascending): the local slices of my ghost nodes that r
+        owns, and of my owned nodes that are r's ghosts (collective)."""
+        boxes = self.comm.allgather((self.owned_nodes, self.ghost_nodes))
+        g = self.ghost_nodes
+
+        def local(a: Box, b: Box) -> tuple[slice, slice] | None:
+            i0, i1 = max(a.i0, b.i0), min(a.i1, b.i1)
+            j0, j1 = max(a.j0, b.j0), min(a.j1, b.j1)
+            if i0 >= i1 or j0 >= j1:
+                return None
+            return (slice(j0 - g.j0, j1 - g.j0), slice(i0 - g.i0, i1 - g.i0))
+
+        plan = []
+        for r in self.neighbour_ranks:
+            own_r, ghost_r = boxes[r]
+            theirs = local(self.ghost_nodes, own_r)
+            mine = local(ghost_r, self.owned_nodes)
+            if theirs is None and mine is None:
+                continue
+            if theirs is None or mine is None:
+                raise AssertionError(f"ghost overlap with rank {r} is one-sided")
+            plan.append((r, theirs, mine))
+        return plan
+
+    def _buffers(self, dof: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray,
+                                               np.ndarray]]:
+        """Per neighbour of the plan: send and receive buffers for the strip of my ghosts
+        it owns and for the strip of mine it sees (made once per field count)."""
+        bufs = self._halo_buffers.get(dof)
+        if bufs is None:
+            bufs = []
+            for _, theirs, mine in self._halo:
+                a = (theirs[0].stop - theirs[0].start, theirs[1].stop - theirs[1].start, dof)
+                b = (mine[0].stop - mine[0].start, mine[1].stop - mine[1].start, dof)
+                bufs.append((np.empty(a), np.empty(b), np.empty(b), np.empty(a)))
+            self._halo_buffers[dof] = bufs
+        return bufs
+
+    def _exchange(self, arr: np.ndarray, reverse: bool) -> None:
+        """reverse: send my ghost strips to their owners, who add them to their nodes (in
+        ascending rank order: deterministic); else send my owned strips to the ranks that
+        see them as ghosts, which overwrite theirs. Collective over the neighbours."""
+        bufs = self._buffers(arr.shape[2])
+        tag = 7301 if reverse else 7302
+        reqs = []
+        for (r, _, _), (_, r_b, _, r_a) in zip(self._halo, bufs, strict=True):
+            reqs.append(self.comm.Irecv([r_b if reverse else r_a, MPI.DOUBLE], source=r,
+                                        tag=tag))
+        for (r, theirs, mine), (s_a, _, s_b, _) in zip(self._halo, bufs, strict=True):
+            send = s_a if reverse else s_b
+            np.copyto(send, arr[theirs if reverse else mine])
+            reqs.append(self.comm.Isend([send, MPI.DOUBLE], dest=r, tag=tag))
+        MPI.Request.Waitall(reqs)
+        for (_, theirs, mine), (_, r_b, _, r_a) in zip(self._halo, bufs, strict=True):
+            if reverse:
+                arr[mine] += r_b
+            else:
+                arr[theirs] = r_a
+
     def reverse_scatter_add(self) -> None:
         """Add ghost contributions of `p2g_local` to their owners, then refill the ghosts.
 
         After this, `p2g_local` holds on every owned and ghost node the complete sum over
         all ranks' particles (the values are identical on every rank that sees the node).
         """
-        self.p2g_global.zeroEntries()
-        self.p2g_da.localToGlobal(self.p2g_local, self.p2g_global, addv=PETSc.InsertMode.ADD_VALUES)
-        self.p2g_da.globalToLocal(
-            self.p2g_global, self.p2g_local, addv=PETSc.InsertMode.INSERT_VALUES
-        )
+        if not self._halo:
+            return
+        acc = self.local_view(self.p2g_local, N_P2G_FIELDS)
+        self._exchange(acc, reverse=True)
+        self._exchange(acc, reverse=False)
 
     def fill_state_ghosts(self) -> None:
-        """Copy the owned values of `state_global` into every rank's ghosted `state_local`."""
-        self.state_da.globalToLocal(
-            self.state_global, self.state_local, addv=PETSc.InsertMode.INSERT_VALUES
-        )
+        """Copy the owned nodes of every rank's `state_local` into the ranks that see them
+        as ghosts (collective)."""
+        if self._halo:
+            self._exchange(self.local_view(self.state_local, N_STATE_FIELDS), reverse=False)
 
     def destroy(self) -> None:
         """Free the PETSc objects (collective)."""
         for obj in (
-            self.p2g_global,
             self.p2g_local,
-            self.state_global,
             self.state_local,
             self.p2g_da,
             self.state_da,

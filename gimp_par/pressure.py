@@ -566,7 +566,8 @@ class PressureSolver:
         return self._fallback_ksp
 
     def project(self, acc: np.ndarray, dt: float) -> None:
-        """Projected face velocities and pressures into the owned part of `grid.state_global`."""
+        """Projected face velocities and pressures into the owned nodes of `grid.state_local`
+        (its ghosts are filled afterwards by grid.fill_state_ghosts)."""
         g = self.grid
         pc = g.cell_ghost
         if self.decoupled:
@@ -578,8 +579,8 @@ class PressureSolver:
         gi0, gj0 = g.origin
         n = self._active_nodes(g.owned_nodes)
         self._full_pass = False
-        state = g.owned_view(g.state_global, 8)[n.j0 - g.owned_nodes.j0:,
-                                               n.i0 - g.owned_nodes.i0:]
+        state = g.local_view(g.state_local, 8)[n.j0 - g.ghost_nodes.j0:,
+                                              n.i0 - g.ghost_nodes.i0:]
         poisson.project(
             self.faces,
             acc,

@@ -192,7 +192,7 @@ class Simulation:
         old_nodes = [old.rank_node_box(r) for r in range(size)]
         pres = self.solver.x.getArray(readonly=True).reshape(self.solver.owned_cells.shape)
         pres = pres.copy()
-        state = old.owned_view(old.state_global, N_STATE_FIELDS).copy()
+        state = old.state_owned()
         floats, ints = self.parts.pack(np.arange(self.parts.n))
         timers, fallbacks = self.stepper.timers, self.solver.fallbacks
         self.solver.destroy()
@@ -210,8 +210,7 @@ class Simulation:
         self.stepper.timers = timers
         self.solver.fallbacks = fallbacks
         self.solver.x.setArray(pres.ravel())
-        g.state_global.setArray(state.ravel())
-        g.fill_state_ghosts()
+        g.set_state_owned(state)
         self.sort_particles()
         return True
 

@@ -84,7 +84,7 @@ def _global_state(sim: Simulation) -> tuple[dict[str, np.ndarray], np.ndarray, n
     parts = {k: v[order] for k, v in parts.items()}
     state = np.zeros((g.nyc + 1, g.nxc + 1, N_STATE_FIELDS))
     on = g.owned_nodes
-    state[on.j0:on.j1, on.i0:on.i1] = g.owned_view(g.state_global, N_STATE_FIELDS)
+    state[on.j0:on.j1, on.i0:on.i1] = g.state_owned()
     comm.Allreduce(MPI.IN_PLACE, state, op=MPI.SUM)
     pres = np.zeros((g.nyc, g.nxc))
     oc = sim.solver.owned_cells

@@ -186,7 +186,7 @@ def test_faces_beyond_the_active_box_need_no_pass(comm: MPI.Comm, solver: str) -
     fast, full = (s.parts.as_dict() for s in sims)
     for key in ("x", "y", "u", "v", "p"):
         assert np.array_equal(fast[key], full[key]), key
-    states = [s.grid.owned_view(s.grid.state_global, N_STATE_FIELDS) for s in sims]
+    states = [s.grid.state_owned() for s in sims]
     assert np.array_equal(states[0], states[1])
     skipped = comm.allreduce(skipped)
     print(f"{solver}: {steps} steps; active box smaller than the nodes on {skipped} "

@@ -61,7 +61,7 @@ def p2g_owned(grid: Grid, parts: Particles, half_width: float) -> np.ndarray:
     )
     assert bad == 0
     grid.reverse_scatter_add()
-    return grid.owned_view(grid.p2g_global, N_P2G_FIELDS).copy()
+    return grid.local_view(grid.p2g_local, N_P2G_FIELDS)[grid.own_slice].copy()
 
 
 @pytest.mark.parametrize("half_width", [H / 2, H / 4])
@@ -174,4 +174,25 @@ def test_ghost_particles_cover_radius(comm: MPI.Comm) -> None:
     assert near.sum() == gx.size
     assert np.allclose(np.sort(xs[near]), np.sort(gx))
     assert np.allclose(np.sort(ys[near]), np.sort(gy))
+    grid.destroy()
+
+
+def test_state_ghost_fill_copies_the_owners_values(comm: MPI.Comm) -> None:
+    """set_state_owned then every local node, owned or ghost, holds its owner's value
+    (a function of the global node and field), and state_owned gives the owned part."""
+    from gimp_par.grid import N_STATE_FIELDS
+
+    grid = Grid(comm, NXC, NYC, H, WALLS, 3)
+
+    def value(box) -> np.ndarray:
+        j, i, f = np.meshgrid(np.arange(box.j0, box.j1), np.arange(box.i0, box.i1),
+                              np.arange(N_STATE_FIELDS), indexing="ij")
+        return 1e4 * j + 10.0 * i + f + 0.5
+
+    loc = grid.local_view(grid.state_local, N_STATE_FIELDS)
+    loc[...] = -1.0
+    grid.set_state_owned(value(grid.owned_nodes))
+    assert np.array_equal(grid.local_view(grid.state_local, N_STATE_FIELDS),
+                          value(grid.ghost_nodes))
+    assert np.array_equal(grid.state_owned(), value(grid.owned_nodes))
     grid.destroy()
