@@ -6,7 +6,8 @@ particle phases (the dam break's water starts in a quarter of the tank). The pha
 are bulk-synchronous (the node-field phases wait for the rank with most cells, SPH for
 the one with most particles), so `choose_ownership` cuts the column and row ranges at
 equal shares of the weights `1 + lam * particles` for a range of `lam` and keeps the
-split of least predicted `max(cells) + particle_cost * max(particles)`, on PETSc's process
+split of least predicted `max(cells) + particle_cost * max(particles)` (with a pressure
+band, only the cells within the band's width of a particle count as cells), on PETSc's process
 grid or on another of no longer cuts (`process_grids`: on 2 ranks of a square tank both
 1 x 2 and 2 x 1, so water spread along the floor is split by columns). The pressure
 solve keeps the even split of its own DMDA (pressure.py). The choice depends only on
@@ -71,6 +72,17 @@ def split_cost(cells: np.ndarray, particles: np.ndarray, particle_cost: float) -
     return float(cells.max()) + particle_cost * float(particles.max())
 
 
+def active_cells(occupied: np.ndarray, band: int) -> np.ndarray:
+    """The cells (bool, (ny, nx)) within `band` cells (Chebyshev) of an `occupied` one:
+    the pressure band's cells, those the cell phases work on."""
+    from gimp_par.kernels.band import dilate
+
+    mask = np.ascontiguousarray(occupied, dtype=np.uint8)
+    out = np.empty_like(mask)
+    dilate(mask, band, np.empty_like(mask), out)
+    return out.astype(bool)
+
+
 def process_grids(size: int, nxc: int, nyc: int, reference: tuple[int, int],
                   min_width: int) -> list[tuple[int, int]]:
     """The process grids `px x py = size` a split may use: `reference` (PETSc's choice)
@@ -101,13 +113,19 @@ def choose_ownership(
     min_width: int,
     particle_cost: float,
     current: tuple[list[int], list[int]],
+    band: int = 0,
 ) -> tuple[tuple[list[int], list[int]], float, float]:
     """The split of the least predicted cost (`split_cost`) among cuts of the column
     and row weights `1 + lam * particles` for the blends LAMBDAS, on each process grid
     of `proc_sizes` (one `(px, py)` or a list, e.g. from `process_grids`), and the
     present split. Returns (split, its cost, the present split's cost); the present
     split is kept unless another is HYSTERESIS cheaper. Collective (two small
-    all-reduces); deterministic given the particle positions and the present split."""
+    all-reduces, a third of the cells' particle counts with a band); deterministic
+    given the particle positions and the present split.
+
+    band: `method.pressure_band` d; with d > 0 only the cells within d cells of a
+    particle count as cells (`active_cells`): the others are held and their faces
+    skipped, so they cost the cell phases nothing."""
     grids = [proc_sizes] if isinstance(proc_sizes, tuple) else list(proc_sizes)
     size = grids[0][0] * grids[0][1]
     ci = np.clip(np.floor(x / h).astype(np.int64), 0, nxc - 1)
@@ -116,11 +134,21 @@ def choose_ownership(
     hist = hist.astype(np.float64)
     comm.Allreduce(MPI.IN_PLACE, hist, op=MPI.SUM)
     col_p, row_p = hist[:nxc], hist[nxc:]
+    if band > 0:
+        occupied = np.bincount(cj * nxc + ci, minlength=nxc * nyc).astype(np.float64)
+        occupied = occupied.reshape(nyc, nxc)
+        comm.Allreduce(MPI.IN_PLACE, occupied, op=MPI.SUM)
+        active = active_cells(occupied > 0, band).astype(np.float64)
+    else:
+        active = np.ones((nyc, nxc))
+    cum_active = np.zeros((nyc + 1, nxc + 1))  # summed-area table of the active cells
+    cum_active[1:, 1:] = active.cumsum(axis=0).cumsum(axis=1)
+    col_c, row_c = active.sum(axis=0), active.sum(axis=1)
     splits = [(list(current[0]), list(current[1]))]
     for px, py in grids:
         for lam in LAMBDAS:
-            cand = (balanced_ranges(nyc + lam * col_p, px, min_width),
-                    balanced_ranges(nxc + lam * row_p, py, min_width))
+            cand = (balanced_ranges(col_c + lam * col_p, px, min_width),
+                    balanced_ranges(row_c + lam * row_p, py, min_width))
             if cand not in splits:
                 splits.append(cand)
     # particles per rank box of every candidate split
@@ -132,8 +160,11 @@ def choose_ownership(
     comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
     costs = []
     for k, (lx, ly) in enumerate(splits):
-        cells = np.outer(np.asarray(ly), np.asarray(lx)).ravel()  # rank = ri + px rj
-        costs.append(split_cost(cells, counts[k], particle_cost))
+        xe = np.concatenate([[0], np.cumsum(lx)])
+        ye = np.concatenate([[0], np.cumsum(ly)])
+        box = cum_active[np.ix_(ye, xe)]
+        cells = (box[1:, 1:] - box[:-1, 1:] - box[1:, :-1] + box[:-1, :-1]).ravel()
+        costs.append(split_cost(cells, counts[k], particle_cost))  # rank = ri + px rj
     best = int(np.argmin(costs))
     if costs[best] > (1.0 - HYSTERESIS) * costs[0]:
         best = 0

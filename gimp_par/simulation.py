@@ -175,7 +175,7 @@ class Simulation:
             if pq != g.proc_sizes]
         split, _, _ = balance.choose_ownership(
             self.comm, p.x, p.y, g.h, g.nxc, g.nyc, grids, min_width,
-            self.case.parallel.particle_cost, g.ownership)
+            self.case.parallel.particle_cost, g.ownership, self.case.method.pressure_band)
         return self.relayout(split)
 
     def relayout(self, ownership: tuple[list[int], list[int]]) -> bool:

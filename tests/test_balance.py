@@ -50,6 +50,28 @@ def test_split_cost_prefers_balanced_particles_only_when_they_dominate() -> None
     assert balance.split_cost(np.array([800, 800]), np.array([4000, 0]), 10.0) == cost0
 
 
+def test_a_band_counts_only_the_cells_near_particles() -> None:
+    """With a pressure band of d cells only the cells within d of a particle cost the
+    cell phases. The same water as above, at particle_cost 0.1: without a band the even
+    split wins (1600 cells against 400 for the particles); with a band of 4 the cells
+    are the 14 x 24 near the water, so the particles are split between the ranks."""
+    nx = ny = 40
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.0, 10.0, 4000)
+    y = rng.uniform(0.0, 20.0, 4000)
+    even = ([20, 20], [40])
+    plain, _, _ = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny, (2, 1), 4,
+                                           0.1, even)
+    assert plain == even
+    banded, cost, cost0 = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny,
+                                                   (2, 1), 4, 0.1, even, band=4)
+    assert 4 <= banded[0][0] <= 8 and cost < 0.7 * cost0
+    # the present split's cost: all 14 x 24 band cells on rank 0, with its 4000 particles
+    assert cost0 == pytest.approx(14 * 24 + 0.1 * 4000)
+    active = balance.active_cells(np.pad(np.ones((20, 10), bool), ((0, 20), (0, 30))), 4)
+    assert active.sum() == 14 * 24
+
+
 def test_process_grids_keep_the_cuts_no_longer_than_petscs() -> None:
     assert balance.process_grids(2, 160, 160, (1, 2), 4) == [(1, 2), (2, 1)]
     assert balance.process_grids(4, 160, 160, (2, 2), 4) == [(2, 2)]  # 1 x 4 cuts more
