@@ -760,8 +760,9 @@ SCHEMA: tuple[Table, ...] = (
     Table("parallel", "How the tank's cells are split over the MPI ranks.", (
         Key("load_balance", STR, "particles", "\"particles\": the particles and node "
             "fields use column and row ranges chosen by a cost model, `max(cells) + "
-            "particle_cost x max(particles)` over the ranks, recomputed every 50 steps "
-            "from the particle positions (deterministic), while the pressure solve keeps "
+            "particle_cost x max(particles)` over the ranks (with a pressure band, only "
+            "the cells within the band's width of a particle count), recomputed every "
+            "50 steps from the particle positions (deterministic), while the pressure solve keeps "
             "PETSc's even split (docs/design.md, Load balance); \"cells\": PETSc's even "
             "split for everything, fixed.", check=one_of("particles", "cells")),
         Key("particle_cost", FLOAT, 1.0, "Cost of one particle's step relative to one "

@@ -198,11 +198,6 @@ class Grid:
         gny, gnx = self.ghost_nodes.shape
         return vec.getArray().reshape(gny, gnx, dof)
 
-    def owned_view(self, vec: PETSc.Vec, dof: int) -> np.ndarray:
-        """A writable (ny, nx, dof) view of the owned part of a global node vector."""
-        ny, nx = self.owned_nodes.shape
-        return vec.getArray().reshape(ny, nx, dof)
-
     def state_owned(self) -> np.ndarray:
         """A copy of the owned nodes' state, (ny, nx, N_STATE_FIELDS)."""
         return self.local_view(self.state_local, N_STATE_FIELDS)[self.own_slice].copy()
