@@ -157,8 +157,9 @@ def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
                 t1s = t1 * t1
                 w = sigma * (t3s * t3s * t3 - 6.0 * t2s * t2s * t2 + 15.0 * t1s * t1s * t1)
                 il = i - gi0
-                w = w if state[jl, il, S_MC] > 0.0 else 0.0
-                pc = state[jl, il, S_P]
+                has_mass = state[jl, il, S_MC] > 0.0
+                w = w if has_mass else 0.0
+                pc = state[jl, il, S_P] if has_mass else 0.0  # (as if skipped: no NaN * 0)
                 ex = dx * inv_r
                 wx = w * ex
                 wy = w * ey
