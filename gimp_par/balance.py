@@ -27,6 +27,7 @@ import numpy as np
 from mpi4py import MPI
 
 from gimp_par.grid import Box
+from gimp_par.kernels.band import dilate
 
 
 def balanced_ranges(weights: np.ndarray, parts: int, min_width: int) -> list[int]:
@@ -75,8 +76,6 @@ def split_cost(cells: np.ndarray, particles: np.ndarray, particle_cost: float) -
 def active_cells(occupied: np.ndarray, band: int) -> np.ndarray:
     """The cells (bool, (ny, nx)) within `band` cells (Chebyshev) of an `occupied` one:
     the pressure band's cells, those the cell phases work on."""
-    from gimp_par.kernels.band import dilate
-
     mask = np.ascontiguousarray(occupied, dtype=np.uint8)
     out = np.empty_like(mask)
     dilate(mask, band, np.empty_like(mask), out)

@@ -69,6 +69,7 @@ def machine_info(reps: int = 5) -> dict[str, Any]:
     import os
     import platform
 
+    import llvmlite.binding as llvm
     import numba
     from numba.core import config
 
@@ -87,8 +88,6 @@ def machine_info(reps: int = 5) -> dict[str, Any]:
         t0 = time.perf_counter()
         loop(CALIBRATION_ITERATIONS)
         best = min(best, time.perf_counter() - t0)
-    import llvmlite.binding as llvm
-
     return {
         "cpu": model,
         "numba_target": config.CPU_NAME or llvm.get_host_cpu_name(),

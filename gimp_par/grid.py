@@ -253,6 +253,8 @@ class Grid:
         """reverse: send my ghost strips to their owners, who add them to their nodes (in
         ascending rank order: deterministic); else send my owned strips to the ranks that
         see them as ghosts, which overwrite theirs. Collective over the neighbours."""
+        if not self._halo:  # one rank
+            return
         bufs = self._buffers(arr.shape[2])
         tag = 7301 if reverse else 7302
         reqs = []
@@ -276,8 +278,6 @@ class Grid:
         After this, `p2g_local` holds on every owned and ghost node the complete sum over
         all ranks' particles (the values are identical on every rank that sees the node).
         """
-        if not self._halo:
-            return
         acc = self.local_view(self.p2g_local, N_P2G_FIELDS)
         self._exchange(acc, reverse=True)
         self._exchange(acc, reverse=False)
@@ -285,8 +285,7 @@ class Grid:
     def fill_state_ghosts(self) -> None:
         """Copy the owned nodes of every rank's `state_local` into the ranks that see them
         as ghosts (collective)."""
-        if self._halo:
-            self._exchange(self.local_view(self.state_local, N_STATE_FIELDS), reverse=False)
+        self._exchange(self.local_view(self.state_local, N_STATE_FIELDS), reverse=False)
 
     def destroy(self) -> None:
         """Free the PETSc objects (collective)."""

@@ -89,6 +89,19 @@ def quintic_d2wdr2(r, hs):
 
 
 # ------------------------------------------------------- least-squares pressure
+@numba.njit(**_VECTOR, inline="always")
+def _w_clipped(q):
+    """quintic_w without its constant sigma, for q = r/hs >= 0, branch-free: its pieces
+    clipped with max(., 0), so it is exactly 0 from q = 3 on."""
+    t3 = max(3.0 - q, 0.0)
+    t2 = max(2.0 - q, 0.0)
+    t1 = max(1.0 - q, 0.0)
+    t3s = t3 * t3
+    t2s = t2 * t2
+    t1s = t1 * t1
+    return t3s * t3s * t3 - 6.0 * t2s * t2s * t2 + 15.0 * t1s * t1s * t1
+
+
 @numba.njit(**_VECTOR)
 def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
     """Particle pressure (Pa) by a weighted linear least-squares fit of cell pressures.
@@ -148,14 +161,7 @@ def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
             # docs/performance.md, eighth session)
             for i in range(i_lo, i_hi + 1):
                 dx = (i + 0.5) * h - xa
-                q = math.sqrt(dx * dx + dy * dy) * inv_hs
-                t3 = max(3.0 - q, 0.0)
-                t2 = max(2.0 - q, 0.0)
-                t1 = max(1.0 - q, 0.0)
-                t3s = t3 * t3
-                t2s = t2 * t2
-                t1s = t1 * t1
-                w = sigma * (t3s * t3s * t3 - 6.0 * t2s * t2s * t2 + 15.0 * t1s * t1s * t1)
+                w = sigma * _w_clipped(math.sqrt(dx * dx + dy * dy) * inv_hs)
                 il = i - gi0
                 has_mass = state[jl, il, S_MC] > 0.0
                 w = w if has_mass else 0.0
