@@ -43,6 +43,7 @@ from gimp_par.boundary import is_closed
 from gimp_par.case import PETSC_PREFIX, PRESSURE_SOLVERS
 from gimp_par.errors import SimulationError
 from gimp_par.grid import Box, Grid
+from gimp_par.kernels import fill as kfill
 from gimp_par.kernels import poisson
 
 # the face fields the assembly reads (moved to the solve's split when it differs)
@@ -120,6 +121,7 @@ class PressureSolver:
         self.replicated = solver == "direct"
         self.blocked = bool(band) or self.replicated
         self.orderings: dict[str, int] = {}  # the direct solver's choices, per ordering
+        self._ordered = False  # the replicated block's rows are in the chosen order
         if band and light is None:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
         self.band = PressureBand(grid, band) if band else None
@@ -317,21 +319,20 @@ class PressureSolver:
             if self._band_changed or not self._block:
                 self._build_block()
             blk = self._block
-            if self.replicated:
-                # this rank's values and right-hand side, packed for the all-gather
-                nv = self.values.size
-                values, rhs = self._send[:nv], self._send[nv:]
-            else:
-                values, rhs = self.values, blk["b"].getArray()
+            values = self.values
+            rhs = self._rhs if self.replicated else blk["b"].getArray()
             wrong = poisson.assemble(
                 self.faces, gi0, gj0, *self._band_cells, g.nxc, g.nyc, g.h, dt, self.rho0,
                 g.bkind, g.obstacles, True, *self.light, values, rhs)
             if wrong:
                 raise AssertionError(f"{wrong} cells of the band's block are flagged held")
             if self.replicated:
-                g.comm.Allgatherv(self._send, [self._recv, self._recv_counts, MPI.DOUBLE])
-                np.take(self._recv, self._recv_values, out=self._all_values)
-                np.take(self._recv, self._recv_rhs, out=blk["b"].getArray())
+                # the ranks' values in rank order are the replicated pattern's; the
+                # right-hand sides go to the rows of the elimination order
+                comm = g.comm
+                comm.Allgatherv(values, [self._all_values, self._value_counts, MPI.DOUBLE])
+                comm.Allgatherv(rhs, [self._all_rhs, self._rhs_counts, MPI.DOUBLE])
+                np.take(self._all_rhs, self._eliminated, out=blk["b"].getArray())
                 values = self._all_values
             self.A.setValuesCOO(values, addv=PETSc.InsertMode.INSERT_VALUES)
             return
@@ -366,7 +367,7 @@ class PressureSolver:
                 return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL),
                                   rebuilt=rebuilt)
             if rebuilt and self.replicated:
-                self._choose_ordering()
+                self.ksp = self._direct_ksp()
         else:
             b, x, guess = self.b, self.x, self.x_guess
             if self.fresh_setup_next:
@@ -387,8 +388,9 @@ class PressureSolver:
             stats = self._solve_fallback(stats, b, x, guess)
         if self.blocked:
             mine = x.getArray(readonly=True)
-            if self.replicated:
-                mine = mine[self._row_start:self._row_start + self._band_rows.size]
+            if self.replicated:  # this rank's rows, from where the elimination order put them
+                mine = mine[self._position[self._row_start:self._row_start
+                                           + self._band_rows.size]]
             self.x.getArray()[self._band_rows] = mine
         return stats
 
@@ -486,65 +488,91 @@ class PressureSolver:
         self.A = A
         self._band_rows = rows
         self._band_cells = (np.ascontiguousarray(ii, np.int64), np.ascontiguousarray(jj, np.int64))
-        # the direct solver's KSP comes at the first solve (_choose_ordering)
+        # the direct solver's KSP comes at the first solve (_direct_ksp)
         self.ksp = None if self.replicated else self._new_ksp(A)
         self._band_changed = False
         self._rebuilt = True
 
-    def _choose_ordering(self) -> None:
-        """A fresh direct KSP factored with the fill-reducing ordering, of ORDERINGS, whose
-        factor has the fewest nonzeros (the first on a tie; deterministic: it depends on
-        the block's pattern only), unless the options name an ordering or another
-        preconditioner. Nested dissection wins on a compact block, quotient minimum degree
-        on a thin spread one, whose factorisation it makes about 15% cheaper
-        (docs/performance.md, seventh session). Called at the first solve after a build,
-        when the values are assembled (its factorisation serves that solve)."""
-        candidates = ORDERINGS if ORDERING_OPTION not in user_options() else (None,)
-        best: tuple[float, PETSc.KSP, str] | None = None
-        for ordering in candidates:
-            ksp = self._new_ksp(self.A)
-            pc = ksp.getPC()
-            if pc.getType() not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU):
-                self.ksp = ksp
-                return
-            if ordering is not None:
-                pc.setFactorOrdering(ordering)
-            ksp.setUp()
-            fill = pc.getFactorMatrix().getInfo()["nz_used"]
-            if best is None or fill < best[0]:
-                if best is not None:
-                    best[1].destroy()
-                best = (fill, ksp, ordering or "from the options")
-            else:
-                ksp.destroy()
+    def _direct_ksp(self) -> PETSc.KSP:
+        """A fresh direct KSP for the replicated block. Its rows are already in the
+        elimination order that _replicated_block chose, so it factors them as they come
+        (ordering "natural"), unless the options name another preconditioner or an
+        ordering: then the block is in its own order and the options rule."""
+        ksp = self._new_ksp(self.A)
+        pc = ksp.getPC()
+        if pc.getType() in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU) and self._ordered:
+            pc.setFactorOrdering("natural")
+        return ksp
+
+    def _elimination_order(self, pattern: PETSc.Mat) -> np.ndarray:
+        """The rows of the block (`pattern`: its nonzeros, on this rank) in the order a direct
+        solver eliminates them: of the fill-reducing orderings ORDERINGS, the one whose
+        Cholesky factor has the fewest nonzeros (the first on a tie; it depends on the
+        pattern only, so the choice is deterministic). Nested dissection wins on a
+        compact block, quotient minimum degree on a thin spread one, whose factorisation
+        it makes about 15% cheaper (docs/performance.md, seventh session). The fill is
+        counted from the pattern (kernels/fill.py): no trial factorisation. With an
+        ordering or another preconditioner named in the options: the block's own order."""
+        self._ordered = False
+        n = pattern.getSize()[0]
+        pc_type = PETSc.Options().getString(PREFIX + "pc_type", PETSc.PC.Type.CHOLESKY)
+        named = (pc_type not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU)
+                 or ORDERING_OPTION in user_options())
+        if named or n == 0:
+            if named:
+                self.orderings["from the options"] = self.orderings.get("from the options",
+                                                                        0) + 1
+            return np.arange(n, dtype=np.int64)
+        indptr, indices, _ = pattern.getValuesCSR()
+        indptr = np.asarray(indptr, np.int64)
+        indices = np.asarray(indices, np.int64)
+        best: tuple[int, np.ndarray, str] | None = None
+        for ordering in ORDERINGS:
+            rperm, cperm = pattern.getOrdering(ordering)
+            perm = rperm.getIndices().astype(np.int64)
+            rperm.destroy()
+            cperm.destroy()
+            nonzeros = kfill.cholesky_fill(indptr, indices, perm)
+            if best is None or nonzeros < best[0]:
+                best = (nonzeros, perm, ordering)
         assert best is not None
-        self.ksp = best[1]
         self.orderings[best[2]] = self.orderings.get(best[2], 0) + 1
+        self._ordered = True
+        return best[1]
 
     def _replicated_block(self, comm: MPI.Comm, coo_rows: np.ndarray, coo_cols: np.ndarray,
                           n: int) -> PETSc.Mat:
-        """The whole block on this rank alone (PETSC_COMM_SELF), its COO pattern the
-        ranks' patterns in rank order, and the plan of the per-step all-gather: rank r
-        sends its nv_r values then its n_r right-hand sides (collective)."""
+        """The whole block on this rank alone (PETSC_COMM_SELF), its rows and columns
+        renumbered into the elimination order, and the plan of the per-step all-gathers:
+        of the ranks' values (in rank order they are the COO entries of the block) and of
+        their right-hand sides (collective)."""
         nv = int(coo_cols.size)
         parts = comm.allgather((np.asarray(coo_rows, np.int64), np.asarray(coo_cols, np.int64), n))
         all_rows = np.concatenate([r for r, _, _ in parts])
         all_cols = np.concatenate([c for _, c, _ in parts])
         sizes = np.array([[c.size, k] for _, c, k in parts], np.int64)  # (nv_r, n_r)
-        counts = sizes.sum(axis=1)
-        displs = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        self._send = np.zeros(nv + n)
-        self._recv = np.zeros(int(counts.sum()))
-        self._recv_counts = (counts.tolist(), displs.tolist())
-        self._recv_values = np.concatenate(
-            [d + np.arange(v) for d, (v, _) in zip(displs, sizes, strict=True)]).astype(np.int64)
-        self._recv_rhs = np.concatenate(
-            [d + v + np.arange(k) for d, (v, k) in zip(displs, sizes, strict=True)]
-        ).astype(np.int64)
+        self._value_counts = (sizes[:, 0].tolist(),
+                              np.concatenate([[0], np.cumsum(sizes[:-1, 0])]).tolist())
+        self._rhs_counts = (sizes[:, 1].tolist(),
+                            np.concatenate([[0], np.cumsum(sizes[:-1, 1])]).tolist())
+        self._rhs = np.zeros(n)
         self._all_values = np.zeros(all_cols.size)
         total = int(sizes[:, 1].sum())
+        self._all_rhs = np.zeros(total)
+        assert nv == int(sizes[comm.Get_rank(), 0])
+        # the block in the ranks' numbering: only its pattern, for the orderings
+        pattern = PETSc.Mat().createAIJ(size=(total, total), comm=PETSc.COMM_SELF)
+        pattern.setPreallocationCOO(all_rows.astype(PETSc.IntType),
+                                    all_cols.astype(PETSc.IntType))
+        pattern.setValuesCOO(np.ones(all_cols.size))  # assembled: the orderings read it
+        eliminated = self._elimination_order(pattern)
+        pattern.destroy()
+        position = np.empty(total, np.int64)  # the ranks' row k is row position[k]
+        position[eliminated] = np.arange(total, dtype=np.int64)
+        self._eliminated, self._position = eliminated, position
         A = PETSc.Mat().createAIJ(size=(total, total), comm=PETSc.COMM_SELF)
-        A.setPreallocationCOO(all_rows.astype(PETSc.IntType), all_cols.astype(PETSc.IntType))
+        A.setPreallocationCOO(position[all_rows].astype(PETSc.IntType),
+                              position[all_cols].astype(PETSc.IntType))
         return A
 
     def _fallback(self) -> PETSc.KSP:

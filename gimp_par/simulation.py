@@ -25,6 +25,7 @@ from gimp_par.case import Case
 from gimp_par.errors import RunStopped, SimulationError
 from gimp_par.grid import N_STATE_FIELDS, Grid, ghost_width_for
 from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
+from gimp_par.kernels.motion import fastest_speed
 from gimp_par.kernels.poisson import max_divergence
 from gimp_par.kernels.sph import lattice_stability
 from gimp_par.particles import (
@@ -314,8 +315,8 @@ class Simulation:
         p = self.parts
         local = np.zeros(6)
         if p.n:
-            vmax = float(np.sqrt(np.max(p.u * p.u + p.v * p.v)))
-            finite = math.isfinite(vmax) and bool(np.isfinite(p.x).all() and np.isfinite(p.y).all())
+            vmax = fastest_speed(p.x, p.y, p.u, p.v, p.n)
+            finite = math.isfinite(vmax)
             local[0] = vmax if finite else 0.0
             local[1] = 0.0 if finite else 1.0
         local[2] = lost

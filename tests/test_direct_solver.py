@@ -80,8 +80,9 @@ def test_solver_key() -> None:
 
 
 def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) -> None:
-    """At each block build the direct solver factors with nd and qmd and keeps the factor
-    with fewer nonzeros; an ordering named in the options is used as it is."""
+    """At each block build the direct solver orders the block's rows by nd or by qmd,
+    whichever fills the factor less (the replicated block is renumbered into that order);
+    an ordering named in the options is used as it is."""
     from petsc4py import PETSc
 
     from gimp_par.pressure import ORDERINGS
@@ -94,10 +95,14 @@ def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) ->
     solver = sim.solver
     assert sum(solver.orderings.values()) >= 1 and set(solver.orderings) <= set(ORDERINGS)
     kept = solver.ksp.getPC().getFactorMatrix().getInfo()["nz_used"]
+    # the block in the ranks' numbering: row k of it is row position[k] of solver.A
+    position = PETSc.IS().createGeneral(solver._position.astype(PETSc.IntType),
+                                        comm=PETSc.COMM_SELF)
+    own = solver.A.permute(position, position)
     fills = {}
     for ordering in ORDERINGS:
         ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-        ksp.setOperators(solver.A)
+        ksp.setOperators(own)
         ksp.setType("preonly")
         ksp.getPC().setType("cholesky")
         ksp.getPC().setFactorOrdering(ordering)
@@ -106,6 +111,8 @@ def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) ->
         ksp.destroy()
     print(f"factor nonzeros {fills}, kept {kept}; choices {solver.orderings}")
     assert kept == min(fills.values())
+    own.destroy()
+    position.destroy()
     sim.destroy()
     named = load_case(ROOT / "cases/dam_break_cfl.toml",
                       [*COARSE, "pressure.solver=direct", "method.pressure_band=3",

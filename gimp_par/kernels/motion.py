@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
@@ -285,3 +287,19 @@ def compact(a: np.ndarray, keep: np.ndarray, n: int) -> int:
             a[m] = a[i]
             m += 1
     return m
+
+
+@nb.njit(cache=True)
+def fastest_speed(x: np.ndarray, y: np.ndarray, u: np.ndarray, v: np.ndarray,
+                  n: int) -> float:
+    """The largest particle speed sqrt(u^2 + v^2) (m/s) of the first n particles, 0 for
+    none; NaN if a position or a velocity is not finite. One pass: the health check of
+    every step."""
+    fastest = 0.0
+    finite = True
+    for k in range(n):
+        s = u[k] * u[k] + v[k] * v[k]
+        # inf - inf and NaN - NaN are NaN; finite - finite is 0
+        finite &= (s - s == 0.0) & (x[k] - x[k] == 0.0) & (y[k] - y[k] == 0.0)
+        fastest = max(fastest, s)
+    return math.sqrt(fastest) if finite else math.nan
