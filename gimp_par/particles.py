@@ -258,17 +258,21 @@ class Exchanger:
                 parts.keep(owner == self.rank)
             return n_leaving
         # the neighbours exchange counts even when nothing leaves (each waits for them)
-        leaving = owner != self.rank
-        nb = self._nb_index[owner[leaving]]
-        lost = int((nb < 0).sum())
-        idx_leaving = np.flatnonzero(leaving)
-        out_f, out_i = [], []
-        for k in range(len(self.neighbours)):
-            f, i = parts.pack(idx_leaving[nb == k])
-            out_f.append(f)
-            out_i.append(i)
+        lost = 0
         if n_leaving:
+            leaving = owner != self.rank
+            nb = self._nb_index[owner[leaving]]
+            lost = int((nb < 0).sum())
+            idx_leaving = np.flatnonzero(leaving)
+            out_f, out_i = [], []
+            for k in range(len(self.neighbours)):
+                f, i = parts.pack(idx_leaving[nb == k])
+                out_f.append(f)
+                out_i.append(i)
             parts.keep(~leaving)
+        else:  # most steps: empty blocks of the right widths
+            f, i = parts.pack(np.zeros(0, np.int64))
+            out_f, out_i = [f] * len(self.neighbours), [i] * len(self.neighbours)
         in_f, in_i = self._exchange(out_f, out_i)
         assert in_i is not None
         for f, i in zip(in_f, in_i, strict=True):
