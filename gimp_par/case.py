@@ -550,8 +550,9 @@ PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
                   ("mg_levels_ksp_type", "richardson"), ("mg_levels_pc_type", "sor"),
                   ("mg_levels_ksp_max_it", "1"))
 # `pressure.solver = "direct"`: a sparse Cholesky factorisation of the whole system,
-# gathered on every rank (pressure.py: one all-gather per step; nested dissection or
-# quotient minimum degree, whichever fills the factor less), applied once by Richardson;
+# gathered on every rank (pressure.py: two all-gathers per step) with its rows in the
+# order of nested dissection or quotient minimum degree, whichever fills the factor
+# less (counted from the pattern at each build), applied once by Richardson;
 # the true residual is still checked against ksp_rtol (a second application if needed,
 # else the fallback). From a zero initial guess: the last step's pressure
 # buys nothing here, and at a density contrast of 1e8 its residual can exceed the
@@ -562,7 +563,7 @@ PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
 PETSC_DIRECT = (("ksp_type", "richardson"), ("ksp_max_it", "2"),
                 ("ksp_norm_type", "unpreconditioned"), ("ksp_rtol", "1e-8"),
                 ("ksp_initial_guess_nonzero", "false"),
-                ("pc_type", "cholesky"), ("pc_factor_mat_ordering_type", "nd"))
+                ("pc_type", "cholesky"))
 PRESSURE_SOLVERS = {"gamg": PETSC_DEFAULTS, "direct": PETSC_DIRECT}
 PETSC_PREFIX = "pressure_"
 
@@ -775,8 +776,9 @@ SCHEMA: tuple[Table, ...] = (
             "\"direct\" = a sparse Cholesky factorisation of the whole system on every "
             "rank (assembled there from one all-gather of the ranks' rows), applied once, "
             "its residual checked (" + ", ".join(
-                f"{k}={v}" for k, v in PETSC_DIRECT) + "; the ordering is nd or qmd, "
-            "whichever fills the factor less, unless the options name one), faster below "
+                f"{k}={v}" for k, v in PETSC_DIRECT) + "; the rows are put in the order of nd "
+            "or qmd, whichever fills the factor less, unless the options name an ordering "
+            "(pc_factor_mat_ordering_type)), faster below "
             "about 10^4 "
             "unknowns (a small tank, or the pressure band of the paper's case), slower "
             "above (its set-up grows like n^1.5; docs/performance.md); needs an open side "

@@ -194,6 +194,31 @@ def test_failed_gamg_solve_falls_back_to_cg_icc(comm: MPI.Comm) -> None:
     sim.destroy()
 
 
+@pytest.mark.parametrize("field", ["x", "y", "u", "v"])
+def test_health_check_stops_every_rank_on_a_non_finite_particle(comm: MPI.Comm,
+                                                                field: str) -> None:
+    """The per-step health check reports the fastest particle of all ranks, and a NaN or
+    infinite position or velocity of one particle on one rank stops every rank."""
+    from gimp_par.errors import SimulationError
+
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_DAM)
+    sim = Simulation(case, comm)
+    for _ in range(3):
+        sim.advance()
+    p = sim.parts
+    sim.check_health(0, 0, 0)
+    local = float(np.sqrt(np.max(p.u[:p.n] ** 2 + p.v[:p.n] ** 2))) if p.n else 0.0
+    assert sim.loop.max_speed == comm.allreduce(local, op=MPI.MAX) > 0.0
+    counts = comm.allgather(p.n)
+    last = max(r for r, n in enumerate(counts) if n)  # the last rank with particles
+    if comm.rank == last:
+        getattr(p, field)[p.n // 2] = np.inf if field in "uv" else np.nan
+    with pytest.raises(SimulationError) as e:
+        sim.check_health(0, 0, 0)
+    assert e.value.reason == "non_finite"
+    sim.destroy()
+
+
 def test_closed_full_tank_gauge(comm: MPI.Comm) -> None:
     """A sealed tank full of water under gravity: the pressure level is free (null space),
     so the SPH step gauges the smallest particle pressure to 0. Without that gauge the
