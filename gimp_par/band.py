@@ -15,9 +15,12 @@ the cells with mass are dilated by d (the band) and by d - 2 (its core), and the
 build happens when a cell outside the core has mass. So a cell with mass is always at
 least 3 cells from a held cell, beyond every uGIMP support (1.5 cells at one particle
 per cell). Between builds the solve's block keeps its pattern, so GAMG reuses its
-set-up. The rebuild test depends only on the masses: a run is deterministic, and a
-build forced at each fresh preconditioner set-up (every ALIGN_STEPS steps) makes a
-restart continue like the run it comes from.
+set-up. The rebuild test depends only on the masses: a run is deterministic. Under
+CG + GAMG a build is also forced at each fresh preconditioner set-up (every ALIGN_STEPS
+steps, where checkpoints fall), so that a restart continues like the run it comes from.
+The direct solve has no preconditioner history: its band is rebuilt only when the mass
+leaves the core, and a checkpoint stores the mass flags of the band's last build
+(`built_mass`), from which a restart rebuilds the same band (`restore`).
 
 This module owns the band's communication: a global OR per step (whether to rebuild)
 and, at a build, one ghost fill of the mass flags on a cell DMDA of stencil width d + 1.
@@ -69,6 +72,7 @@ class PressureBand:
         self._core_ghost = np.zeros(shape, np.uint8)
         self.builds = 0
         self.built = False
+        self.built_mass = np.zeros(oc.shape, np.uint8)  # the owned mass flags of the last build
         self.active_box = Box(0, 0, 0, 0)  # cells, set at a build
         self._flag = np.zeros(1, np.int32)
 
@@ -103,7 +107,17 @@ class PressureBand:
         self._build()
         return True
 
+    def restore(self, built_mass: np.ndarray) -> None:
+        """Build the band from the owned cells' mass flags of an earlier build (a
+        checkpoint's `built_mass`), as that build did (collective)."""
+        if built_mass.shape != self._mass.shape:
+            raise ValueError(f"band mass flags of shape {built_mass.shape}, this rank owns "
+                             f"{self._mass.shape} cells")
+        self._mass[...] = built_mass != 0
+        self._build()
+
     def _build(self) -> None:
+        self.built_mass[...] = self._mass
         self._global.getArray()[:] = self._mass.ravel()
         self.da.globalToLocal(self._global, self._local, addv=PETSc.InsertMode.INSERT_VALUES)
         self._flags[...] = self._local.getArray(readonly=True).reshape(self.ghost.shape) > 0.5

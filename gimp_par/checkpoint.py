@@ -156,6 +156,11 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
                                 dtype=np.float64)
         _write_slab(dset, (on.j0, on.i0, 0), g.state_owned(),
                     dxpl)
+        band = sim.solver.band_state()
+        if band is not None:  # the mass flags of the pressure band's last build
+            oc = g.owned_cells
+            dset = f.create_dataset("band_mass", shape=(ny, nx), dtype=np.uint8)
+            _write_slab(dset, (oc.j0, oc.i0), band, dxpl)
 
     def publish() -> None:
         with open(tmp, "rb") as fh:
@@ -228,6 +233,8 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
         block = f["pressure"][j0:j1, i0:i1]
         on = g.owned_nodes
         state = f["grid_state"][on.j0:on.j1, on.i0:on.i1, :]
+        oc = g.owned_cells
+        band = f["band_mass"][oc.j0:oc.j1, oc.i0:oc.i1] if "band_mass" in f else None
     n = fields["x"].size
     floats = np.empty((n, len(FLOAT_FIELDS)))
     ints = np.empty((n, len(INT_FIELDS)), np.int64)
@@ -239,6 +246,8 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
     p.append(floats, ints)
     sim.solver.x.setArray(np.ascontiguousarray(block, dtype=np.float64).ravel())
     g.set_state_owned(state)
+    if band is not None:
+        sim.solver.restore_band(band)
     sim.loop = _loop_from_json(meta["loop"], type(sim.loop))
     if not math.isfinite(sim.loop.t):
         raise CaseError("--restart", str(path), "holds a non-finite time")

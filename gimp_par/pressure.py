@@ -122,6 +122,7 @@ class PressureSolver:
         self.blocked = bool(band) or self.replicated
         self.orderings: dict[str, int] = {}  # the direct solver's choices, per ordering
         self._ordered = False  # the replicated block's rows are in the chosen order
+        self._restore_band: np.ndarray | None = None  # a checkpoint's band, for update_band
         if band and light is None:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
         self.band = PressureBand(grid, band) if band else None
@@ -283,6 +284,17 @@ class PressureSolver:
         )
         return self.faces
 
+    def band_state(self) -> np.ndarray | None:
+        """The owned cells' mass flags (uint8) of the band's last build, which a checkpoint
+        stores (None without a band)."""
+        return None if self.band is None else self.band.built_mass
+
+    def restore_band(self, built_mass: np.ndarray) -> None:
+        """Have the next update_band rebuild the band from a checkpoint's mass flags of
+        the owned cells (uint8): a restart then solves on the band the stored run had."""
+        if self.band is not None:
+            self._restore_band = np.asarray(built_mass, np.uint8)
+
     def _active_nodes(self, nodes: Box) -> Box:
         """The nodes of `nodes` whose faces a step must compute: all of them without a band
         or at a band build; between builds, those of the band's active box (beyond it
@@ -296,12 +308,21 @@ class PressureSolver:
         return Box(i0, max(i0, i1), j0, max(j0, j1))
 
     def update_band(self, acc: np.ndarray) -> None:
-        """Rebuild the pressure band if the mass left its core (or a fresh set-up is due)
-        and flag its held cells in `self.faces` (collective; no-op without a band).
-        acc: the summed P2G fields on the grid's ghosted node array."""
+        """Rebuild the pressure band if the mass left its core (or, under GAMG, a fresh
+        set-up is due) and flag its held cells in `self.faces` (collective; no-op without a
+        band). After `restore_band`, the first call rebuilds the stored band and then tests
+        it as the run that stored it did. acc: the summed P2G fields on the grid's ghosted
+        node array."""
         if self.band is None:
             return
-        if not self.band.update(acc, force=self.fresh_setup_next or not self._block):
+        restore, self._restore_band = self._restore_band, None
+        # the direct solve has no preconditioner history to reset (band.py)
+        force = (self.fresh_setup_next and not self.replicated) or (
+            not self._block and restore is None)
+        if restore is not None and not force:
+            self.band.restore(restore)
+            self.band.update(acc, force=False)
+        elif not self.band.update(acc, force=force):
             return
         ring = self.grid.cell_ghost
         gi0, gj0 = self.grid.origin

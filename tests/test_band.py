@@ -218,3 +218,47 @@ def test_fallback_follows_the_block_through_band_builds(comm: MPI.Comm, solver: 
     assert len(sizes) >= 3
     assert sim.solver.fallbacks == steps
     sim.destroy()
+
+
+def test_a_restart_solves_on_the_direct_solves_stored_band(comm: MPI.Comm,
+                                                           shared_tmp) -> None:
+    """The direct solve rebuilds its band only when the mass leaves the core (not at every
+    fresh set-up, every 50 steps, as CG + GAMG does), so a checkpoint stores the band's
+    build flags. A restart from it rebuilds that band: its next steps are bit for bit the
+    continuous run's. A band built from the restart's own mass (the restore dropped) gives
+    other steps, at least at one of the checkpoints tried."""
+    from gimp_par.checkpoint import read_checkpoint_meta, restore_checkpoint, write_checkpoint
+
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_BAND, "pressure.solver=direct", "time.end=1.0"])
+    run = Simulation(case, comm)
+    fields = ("x", "y", "u", "v", "p")
+    differed = 0
+    for k in range(6):
+        for _ in range(50):
+            run.advance()
+        path = write_checkpoint(run, shared_tmp / f"ck{k}", {"timeseries_rows": 0,
+                                                             "snapshot_index": 0}, "{}", 1)
+        meta = read_checkpoint_meta(comm, path)
+        restarts = []
+        for keep_band in (True, False):
+            sim = Simulation(case, comm)
+            restore_checkpoint(sim, path, meta)
+            if not keep_band:
+                sim.solver._restore_band = None
+            restarts.append(sim)
+        for _ in range(10):
+            for sim in (run, *restarts):
+                sim.advance()
+        ref, kept, dropped = (s.parts.as_dict() for s in (run, *restarts))
+        for key in fields:
+            assert np.array_equal(ref[key], kept[key]), (k, key)
+        same = all(ref[key].shape == dropped[key].shape and np.array_equal(ref[key], dropped[key])
+                   for key in fields)
+        differed += comm.allreduce(0 if same else 1) > 0
+        for sim in restarts:
+            sim.destroy()
+    print(f"a band from the restart's own mass changed the steps at {differed} of 6 "
+          "checkpoints")
+    assert differed >= 1
+    run.destroy()
