@@ -121,7 +121,6 @@ class PressureSolver:
         self.replicated = solver == "direct"
         self.blocked = bool(band) or self.replicated
         self.orderings: dict[str, int] = {}  # the direct solver's choices, per ordering
-        self._ordered = False  # the replicated block's rows are in the chosen order
         self._restore_band: np.ndarray | None = None  # a checkpoint's band, for update_band
         if band and light is None:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
@@ -520,10 +519,17 @@ class PressureSolver:
         (ordering "natural"), unless the options name another preconditioner or an
         ordering: then the block is in its own order and the options rule."""
         ksp = self._new_ksp(self.A)
-        pc = ksp.getPC()
-        if pc.getType() in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU) and self._ordered:
-            pc.setFactorOrdering("natural")
+        if not self._options_name_the_factor():
+            ksp.getPC().setFactorOrdering("natural")
         return ksp
+
+    @staticmethod
+    def _options_name_the_factor() -> bool:
+        """Whether the options name a preconditioner other than a factorisation, or a
+        factorisation's ordering: then the direct solve leaves the block in its order."""
+        pc_type = PETSc.Options().getString(PREFIX + "pc_type", PETSc.PC.Type.CHOLESKY)
+        return (pc_type not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU)
+                or ORDERING_OPTION in user_options())
 
     def _elimination_order(self, pattern: PETSc.Mat) -> np.ndarray:
         """The rows of the block (`pattern`: its nonzeros, on this rank) in the order a direct
@@ -534,11 +540,8 @@ class PressureSolver:
         it makes about 15% cheaper (docs/performance.md, seventh session). The fill is
         counted from the pattern (kernels/fill.py): no trial factorisation. With an
         ordering or another preconditioner named in the options: the block's own order."""
-        self._ordered = False
         n = pattern.getSize()[0]
-        pc_type = PETSc.Options().getString(PREFIX + "pc_type", PETSc.PC.Type.CHOLESKY)
-        named = (pc_type not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU)
-                 or ORDERING_OPTION in user_options())
+        named = self._options_name_the_factor()
         if named or n == 0:
             if named:
                 self.orderings["from the options"] = self.orderings.get("from the options",
@@ -558,7 +561,6 @@ class PressureSolver:
                 best = (nonzeros, perm, ordering)
         assert best is not None
         self.orderings[best[2]] = self.orderings.get(best[2], 0) + 1
-        self._ordered = True
         return best[1]
 
     def _replicated_block(self, comm: MPI.Comm, coo_rows: np.ndarray, coo_cols: np.ndarray,

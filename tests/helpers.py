@@ -92,3 +92,19 @@ def gather_cells(comm: MPI.Comm, box, values: np.ndarray, shape: tuple[int, int]
     for b, v in comm.allgather((box, np.ascontiguousarray(values))):
         out[b.j0:b.j1, b.i0:b.i1] = v
     return out
+
+
+def factor_nonzeros(A, ordering: str) -> int:
+    """The nonzeros of PETSc's Cholesky factor of the sequential matrix A under
+    `ordering` (a MatOrderingType name)."""
+    from petsc4py import PETSc
+
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    ksp.setOperators(A)
+    ksp.setType("preonly")
+    ksp.getPC().setType("cholesky")
+    ksp.getPC().setFactorOrdering(ordering)
+    ksp.setUp()
+    nonzeros = int(ksp.getPC().getFactorMatrix().getInfo()["nz_used"])
+    ksp.destroy()
+    return nonzeros

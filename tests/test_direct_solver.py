@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import ROOT, advance, gather_cells, light_phase
+from helpers import ROOT, advance, factor_nonzeros, gather_cells, light_phase
 from mpi4py import MPI
 
 from gimp_par.case import PRESSURE_SOLVERS, load_case
@@ -99,16 +99,7 @@ def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) ->
     position = PETSc.IS().createGeneral(solver._position.astype(PETSc.IntType),
                                         comm=PETSc.COMM_SELF)
     own = solver.A.permute(position, position)
-    fills = {}
-    for ordering in ORDERINGS:
-        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-        ksp.setOperators(own)
-        ksp.setType("preonly")
-        ksp.getPC().setType("cholesky")
-        ksp.getPC().setFactorOrdering(ordering)
-        ksp.setUp()
-        fills[ordering] = ksp.getPC().getFactorMatrix().getInfo()["nz_used"]
-        ksp.destroy()
+    fills = {ordering: factor_nonzeros(own, ordering) for ordering in ORDERINGS}
     print(f"factor nonzeros {fills}, kept {kept}; choices {solver.orderings}")
     assert kept == min(fills.values())
     own.destroy()

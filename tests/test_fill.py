@@ -3,6 +3,7 @@ against the factor PETSc computes, on 2D grid patterns with holes."""
 
 import numpy as np
 import pytest
+from helpers import factor_nonzeros
 from petsc4py import PETSc
 
 from gimp_par.kernels.fill import cholesky_fill
@@ -39,16 +40,10 @@ def test_fill_count_is_the_factor_petsc_computes(seed: int, ordering: str) -> No
     rperm, cperm = A.getOrdering(ordering)
     counted = cholesky_fill(np.asarray(indptr, np.int64), np.asarray(indices, np.int64),
                             rperm.getIndices().astype(np.int64))
-    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-    ksp.setOperators(A)
-    ksp.setType("preonly")
-    ksp.getPC().setType("cholesky")
-    ksp.getPC().setFactorOrdering(ordering)
-    ksp.setUp()
-    factored = int(ksp.getPC().getFactorMatrix().getInfo()["nz_used"])
+    factored = factor_nonzeros(A, ordering)
     print(f"{ordering}: counted {counted}, PETSc's factor {factored} nonzeros")
     assert counted == factored
     # more than the lower triangle of A whenever the elimination fills in
     assert counted >= (indices.size + A.getSize()[0]) // 2
-    for obj in (ksp, rperm, cperm, A):
+    for obj in (rperm, cperm, A):
         obj.destroy()
