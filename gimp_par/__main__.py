@@ -301,9 +301,12 @@ def main(argv: list[str] | None = None) -> int:
     phases = sim.phase_times()
     out.finish("completed", f"{lp.step} steps in {wall:.2f} s")
     if rank == 0:
-        summary = {"steps": lp.step, "time": lp.t, "wall_s": wall, "phases_s": phases}
+        summary = {"steps": lp.step, "time": lp.t, "wall_s": wall, "phases_s": phases,
+                   "step_limits": sim.dt_limit_steps}
         (run_dir / TIMING_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     log(comm, f"done: t = {lp.t:.6g} s in {lp.step} steps, {wall:.2f} s wall")
+    log(comm, "  steps by what bound them: " + ", ".join(
+        f"{k} {n}" for k, n in sorted(sim.dt_limit_steps.items(), key=lambda kv: -kv[1])))
     log(
         comm,
         "  phase times (s, max over ranks): "

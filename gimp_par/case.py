@@ -205,11 +205,18 @@ class Physics:
 
 @dataclass(frozen=True, slots=True)
 class Method:
-    """Numerical parameters of METHOD.md (FLIP/PIC, MPM/SPH blend, SPH radius, air floor)."""
+    """Numerical parameters of METHOD.md (FLIP/PIC, MPM/SPH blend, SPH radius, air floor).
 
+    `scheme`: "rate" (the default: the FLIP/PIC blend acts at a rate per unit time, so
+    the answer does not depend on dt) or "paper" (alpha once per step, as the paper);
+    `pressure_fit_radius`: the least-squares particle pressure's radius (cells).
+    """
+
+    scheme: str
     alpha: float
     beta: float
     sph_radius: float
+    pressure_fit_radius: float
     air_density_ratio: float
     wall_beta_width: float
     sph_velocity_base: str = "grid"
@@ -580,6 +587,13 @@ def _default_timeseries(values: dict[str, Any], source: str) -> float:
     return end / 200 if interval_ == 0.0 else min(interval_, end / 200)
 
 
+def _default_fit_radius(values: dict[str, Any], source: str) -> float:
+    if values["method.scheme"] == "paper":  # the paper's reading: the SPH radius
+        return (float(values["method.sph_radius"]) * float(values["particles.spacing"])
+                / float(values["grid.cell_size"]))
+    return 2.0
+
+
 def _wall(side: str, default: str) -> Key:
     return Key(side, STR, default, f"Boundary condition of the {side} side.",
                check=one_of(*WALL_TYPES))
@@ -694,7 +708,15 @@ SCHEMA: tuple[Table, ...] = (
             each_abs_le(1000.0)),
     )),
     Table("method", "Parameters of the numerical method (METHOD.md sections 3-5).", (
-        Key("alpha", FLOAT, 0.9, "FLIP fraction: `v_MPM = alpha v_FLIP + (1 - alpha) v_PIC`.",
+        Key("scheme", STR, "rate", "How the FLIP/PIC blend of eq. 4 acts in time: "
+            "\"rate\" = at a fixed rate per unit time, so the answer does not depend on dt: "
+            "each step keeps the FLIP fraction `alpha^(dt / t_c)`, `t_c = h / (U + "
+            "sqrt(|g| h))` the step at CFL 1 (U the fastest particle); \"paper\" = once "
+            "per step, `alpha` at any dt, as in the paper (more steps damp more: "
+            "docs/convergence.md). The pressure fit radius defaults differ too.",
+            check=one_of("rate", "paper")),
+        Key("alpha", FLOAT, 0.9, "FLIP fraction: `v_MPM = alpha v_FLIP + (1 - alpha) v_PIC`, "
+            "per step at CFL 1 (scheme \"rate\") or per step (scheme \"paper\").",
             check=interval(0.0, 1.0)),
         Key("beta", FLOAT, 0.1, "MPM weight: `v = beta v_MPM + (1 - beta) v_SPH`.",
             check=interval(0.0, 1.0)),
@@ -702,6 +724,14 @@ SCHEMA: tuple[Table, ...] = (
             "2.4 makes the square particle lattice linearly unstable under eq. 7 (still "
             "water drifts); 2.55-2.8 is stable (docs/method.md, section SPH radius).",
             "particle spacings", interval(1.5, 4.0)),
+        Key("pressure_fit_radius", FLOAT, Derived(
+            "2 (scheme \"rate\"); sph_radius x spacing / cell_size (scheme \"paper\")",
+            _default_fit_radius),
+            "Radius of the weighted least-squares fit of the cell pressures that gives each "
+            "particle its pressure (docs/method.md section 6). From 1.5 cells every particle "
+            "sees enough cell centres for a linear fit at any number of particles per cell; "
+            "below it (the paper's reading at 4 x 4 particles per cell: 0.675) some particles "
+            "get a mean or 0, and the run warns.", "cells", interval(0.5, 6.0)),
         Key("air_density_ratio", FLOAT, 1e-3, "`rho_min / rho`: the density floor of faces "
             "that receive no particle mass (the light phase).",
             check=interval(0.0, 0.1, lo_open=True)),
@@ -730,7 +760,9 @@ SCHEMA: tuple[Table, ...] = (
                  "limit); exactly one of dt and cfl"),
         Key("cfl", FLOAT, None, "CFL number of the adaptive step.",
             check=interval(0.0, 4.0, lo_open=True), note="exactly one of dt and cfl"),
-        Key("dt_max", FLOAT, 1e-3, "Largest step in CFL mode.", "s", POSITIVE),
+        Key("dt_max", FLOAT, math.inf, "Largest step in CFL mode; inf = no cap (the CFL "
+            "and stability limits of docs/method.md section 7 keep the step safe).", "s",
+            POSITIVE),
         Key("dt_min", FLOAT, 1e-9, "Smallest step in CFL mode: the run fails if the step "
             "would fall below it.", "s", POSITIVE, note="<= time.dt_max in CFL mode"),
     ), required=True),

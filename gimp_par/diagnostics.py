@@ -10,6 +10,8 @@ Definitions (docs/method.md):
 - clustering: the spread (std/mean) of the cell-centre P2G mass over interior cells,
   i.e. cells more than two cells from any cell with less than 5% of a full cell's mass
   and from an open side; and the smallest distance between two particles.
+- interior density: the mean P2G mass of the same interior cells over a full cell's
+  mass rho h^2 (1 = uncompressed particles).
 """
 
 from __future__ import annotations
@@ -108,8 +110,11 @@ def mass_spread(
     nyc: int,
     full_mass: float,
     wall_flags: np.ndarray,
-) -> tuple[float, int]:
-    """std/mean of interior cell mass and the number of interior cells (global)."""
+) -> tuple[float, int, float]:
+    """Over the interior cells (global): the spread std/mean of the cell mass, their
+    number, and their mean density relative to the fluid's, mean mass / full_mass
+    (1 = the fluid's own density; a drift is compression or expansion of the
+    particles)."""
     open_sides = (1 - np.asarray(wall_flags)).astype(np.int64)
     cnt, s1, s2 = _interior_mass_moments(
         state, origin[0], origin[1], *owned, nxc, nyc, 0.05 * full_mass, open_sides, 2
@@ -118,10 +123,10 @@ def mass_spread(
     comm.Allreduce(MPI.IN_PLACE, tot, op=MPI.SUM)
     cnt, s1, s2 = tot
     if cnt < 1:
-        return float("nan"), 0
+        return float("nan"), 0, float("nan")
     mean = s1 / cnt
     var = max(s2 / cnt - mean * mean, 0.0)
-    return float(np.sqrt(var) / mean), int(cnt)
+    return float(np.sqrt(var) / mean), int(cnt), float(mean / full_mass)
 
 
 def probe_pressures(

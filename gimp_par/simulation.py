@@ -38,7 +38,14 @@ from gimp_par.particles import (
     seeded_id_count,
 )
 from gimp_par.pressure import PressureSolver, SolveStats, push_options
-from gimp_par.step import Physics, Stepper, StepResult, light_phase_reference
+from gimp_par.step import (
+    Physics,
+    Stepper,
+    StepResult,
+    flip_fraction,
+    light_phase_reference,
+    sph_stiffness,
+)
 
 WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 # A run stops (reason energy_growth) when the total energy KE + PE rises above its initial
@@ -52,6 +59,9 @@ ENERGY_GROWTH_LIMIT = 0.05
 ALIGN_STEPS = 50
 # lattice_stability below this (relative eigenvalue; 0 is neutral) counts as unstable
 LATTICE_UNSTABLE = -1e-9
+# The SPH term's step limit is SPH_SAFETY x 2 / omega (2 / omega: the explicit update's
+# linear stability limit on the stiffest lattice mode; docs/method.md section 7)
+SPH_SAFETY = 0.5
 
 
 def log(comm: MPI.Comm, msg: str) -> None:
@@ -74,6 +84,8 @@ class LoopState:
     min_distance: float = math.inf
     injected: int = 0  # particles added through inflows, on all ranks (the same count)
     max_speed: float = 0.0
+    max_pressure: float = 0.0  # largest particle pressure of the last step (Pa), >= 0
+    last_dt: float = 0.0  # the last step (s): the leapfrog's kick is (last_dt + dt) / 2
     max_div: float = 0.0
     energy0: float | None = None
     ke_max: float = 0.0
@@ -90,8 +102,9 @@ class Simulation:
         walls = case.tank.walls
         sides = (walls.left, walls.right, walls.bottom, walls.top)
         sph_radius = case.method.sph_radius * s
+        fit_radius = case.method.pressure_fit_radius * h
         self._wall_flags = tuple(WALL_CODES[w] for w in sides)
-        self._ghost_width = ghost_width_for(h, sph_radius)
+        self._ghost_width = ghost_width_for(h, max(sph_radius, fit_radius))
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
                       b.omega, b.gradient)
@@ -113,11 +126,18 @@ class Simulation:
             alpha=case.method.alpha,
             beta=case.method.beta,
             sph_radius=sph_radius,
+            fit_radius=fit_radius,
             air_density_ratio=case.method.air_density_ratio,
             wall_beta_width=case.method.wall_beta_width * h,
             noslip=tuple(1 if w == "no-slip" else 0 for w in sides),
             sph_velocity_base=case.method.sph_velocity_base,
+            scheme=case.method.scheme,
         )
+        # omega^2 = sph_stiffness * P of the SPH term's fastest lattice mode (1/s^2 per
+        # Pa): the explicit stability limit of the step (docs/method.md section 7)
+        self._sph_stiffness = (
+            sph_stiffness(case.method.sph_radius, s, rho0, case.method.beta)
+            if self.physics.has_sph else 0.0)
         self._make_solvers()
         self.loop = LoopState()
         # set by the command line: a signal number to stop at (any rank), a function that
@@ -130,10 +150,16 @@ class Simulation:
         self.wall_checkpoint_due = False
         self._next_wall_checkpoint = math.inf
         self._last_dt = 0.0
+        self.dt_limit = ""  # what bound the last step (choose_dt)
+        self.dt_limit_steps: dict[str, int] = {}  # steps bound by each limit, this run
         self.rebalances = 0
         self.sort_particles()
         self._g_abs = math.hypot(*case.physics.gravity)
         self.rebalance()
+        # the first step's limits: the fastest initial particle and a bound on the pressure
+        # before the first solve (a restart replaces both with the checkpoint's)
+        self.check_health(0, 0, 0)
+        self.loop.max_pressure = self.initial_pressure_bound()
 
     # -- the rank layout (gimp_par/balance.py) ------------------------------------------
     def _make_grid(self, ownership: tuple[list[int], list[int]] | None) -> Grid:
@@ -222,7 +248,10 @@ class Simulation:
         solve = {"gamg": "CG+GAMG", "direct": "sparse Cholesky"}[c.pressure.solver]
         if c.method.pressure_band:
             solve += f", band of {c.method.pressure_band} cells"
-        on, off = ["uGIMP P2G/G2P", f"variational pressure projection ({solve})"], []
+        blend = {"rate": "per unit time", "paper": "per step"}[c.method.scheme]
+        on = ["uGIMP P2G/G2P", f"FLIP/PIC blend {blend} (method.scheme = {c.method.scheme})",
+              f"variational pressure projection ({solve})"]
+        off: list[str] = []
         (on if c.has_gravity else off).append("gravity")
         (on if ph.has_viscosity else off).append("viscosity")
         (on if ph.has_sph else off).append("SPH pressure-gradient correction")
@@ -239,6 +268,12 @@ class Simulation:
     def setup_warnings(self) -> list[str]:
         """Warnings about the case's choices, printed at start (measured, not guessed)."""
         warnings = []
+        fit = self.case.method.pressure_fit_radius
+        if self.physics.has_sph and fit < 1.5:
+            warnings.append(
+                f"method.pressure_fit_radius = {fit:g} cells: below 1.5 cells some particles "
+                "see too few cell centres for a linear pressure fit (they get a weighted "
+                "mean, or 0 with no cell); 2 is the default (docs/method.md section 6)")
         if self.physics.has_sph:
             r = self.case.method.sph_radius
             stability = lattice_stability(r)
@@ -288,22 +323,67 @@ class Simulation:
         p.permute(np.argsort(key, kind="stable"))
 
     # -- time step control -------------------------------------------------------------
+    def crossing_time(self) -> float:
+        """The step at CFL 1 of the grid, h / (U + sqrt(|g| h)) (s; inf if nothing moves
+        and there is no gravity), U the fastest particle or inflow: the time scale of the
+        FLIP/PIC rate (step.flip_fraction)."""
+        h = self.grid.h
+        speed = max(self.loop.max_speed, self.boundary.max_inflow_speed)
+        den = speed + math.sqrt(self._g_abs * h)
+        return h / den if den > 0.0 else math.inf
+
+    def initial_pressure_bound(self) -> float:
+        """A bound (Pa) on the pressure before the first solve, for the first step's SPH
+        limit: the hydrostatic pressure of the fluid's whole height along g,
+        rho0 |g| (max - min of -g.x/|g| over the particles), plus rho0 U^2. Collective."""
+        p, gx, gy = self.parts, *self.physics.gravity
+        if p.n:
+            pot = -(gx * p.x[:p.n] + gy * p.y[:p.n])
+            local = np.array([pot.max(), -pot.min()])
+        else:
+            local = np.array([-math.inf, -math.inf])
+        self.comm.Allreduce(MPI.IN_PLACE, local, op=MPI.MAX)
+        span = local[0] + local[1] if np.all(np.isfinite(local)) else 0.0
+        return self.physics.rho0 * (span + self.loop.max_speed ** 2)
+
+    def step_limits(self) -> dict[str, float]:
+        """Each limit on the next step (s), docs/method.md section 7: the CFL limits of the
+        grid, `cfl h / (U + sqrt(|g| h))`, and of the particle spacing, `cfl s / U` (with
+        fewer than one particle per cell: a particle moves at most cfl spacings); the
+        explicit SPH term, `SPH_SAFETY 2 / omega`, omega^2 = stiffness x the largest particle
+        pressure; the explicit viscosity `h^2 / (4 nu)`; time.dt_max. CFL mode only."""
+        tc, h = self.case.time, self.grid.h
+        s = self.case.particles.spacing
+        speed = max(self.loop.max_speed, self.boundary.max_inflow_speed)
+        limits = {"cfl_grid": tc.cfl * self.crossing_time()}
+        if s < h * (1 - 1e-9) and speed > 0.0:
+            limits["cfl_particles"] = tc.cfl * s / speed
+        omega2 = self._sph_stiffness * self.loop.max_pressure
+        if omega2 > 0.0:
+            limits["sph"] = SPH_SAFETY * 2.0 / math.sqrt(omega2)
+        if math.isfinite(self.case.viscous_dt_limit):
+            limits["viscous"] = self.case.viscous_dt_limit
+        if math.isfinite(tc.dt_max):
+            limits["dt_max"] = tc.dt_max
+        return limits
+
     def choose_dt(self) -> float:
-        """Fixed dt, or CFL: dt = cfl h / (max|v| + sqrt(|g| h)), capped by dt_max."""
+        """Fixed dt, or CFL: the smallest of step_limits(); its name is `dt_limit`."""
         tc = self.case.time
         remaining = tc.end - self.loop.t
         if tc.dt is not None:
             dt = tc.dt
+            self.dt_limit = "fixed"
         else:
-            h = self.grid.h
-            speed = max(self.loop.max_speed, self.boundary.max_inflow_speed)
-            dt = tc.cfl * h / (speed + math.sqrt(self._g_abs * h) + 1e-300)
-            dt = min(dt, tc.dt_max, self.case.viscous_dt_limit)
+            limits = self.step_limits()
+            self.dt_limit = min(limits, key=limits.__getitem__)
+            dt = limits[self.dt_limit]
             if dt < tc.dt_min:
                 raise SimulationError(
                     "dt_too_small",
-                    f"CFL step {dt:.3e} s fell below time.dt_min = {tc.dt_min:.3e} s "
-                    f"(fastest particle {self.loop.max_speed:.3e} m/s)",
+                    f"the step {dt:.3e} s ({self.dt_limit} limit) fell below time.dt_min = "
+                    f"{tc.dt_min:.3e} s (fastest particle {self.loop.max_speed:.3e} m/s, "
+                    f"largest particle pressure {self.loop.max_pressure:.3e} Pa)",
                 )
         # land exactly on the end time without a sliver step
         if dt >= remaining * (1 - 1e-12) or remaining - dt < 1e-6 * dt:
@@ -313,20 +393,23 @@ class Simulation:
     def check_health(self, lost: int, bad: int, removed: int) -> None:
         """One all-reduce per step: fastest particle and failure counters (collective)."""
         p = self.parts
-        local = np.zeros(6)
+        local = np.zeros(7)
         if p.n:
             vmax = fastest_speed(p.x, p.y, p.u, p.v, p.n)
             finite = math.isfinite(vmax)
             local[0] = vmax if finite else 0.0
             local[1] = 0.0 if finite else 1.0
+            pmax = float(p.p.max()) if self.physics.has_sph else 0.0
+            local[6] = pmax if math.isfinite(pmax) and pmax > 0.0 else 0.0
         local[2] = lost
         local[3] = bad
         local[4] = self.stop_signal  # a signal seen on any rank stops every rank
         if self.comm.rank == 0:  # rank 0's clock decides a wall-clock checkpoint
             local[5] = 1.0 if time.perf_counter() >= self._next_wall_checkpoint else 0.0
-        glob = np.empty(6)
+        glob = np.empty(7)
         self.comm.Allreduce(local, glob, op=MPI.MAX)
         self.loop.max_speed = glob[0]
+        self.loop.max_pressure = glob[6]
         self.stop_requested = glob[4] > 0
         self.stop_signal = int(glob[4])
         self.wall_checkpoint_due = glob[5] > 0
@@ -355,7 +438,7 @@ class Simulation:
         state = g.local_view(g.state_local, N_STATE_FIELDS)
         oc = g.owned_cells
         owned = (oc.i0, oc.i1, oc.j0, oc.j1)
-        spread, n_int = diag.mass_spread(
+        spread, n_int, density = diag.mass_spread(
             comm, state, g.origin, owned, g.nxc, g.nyc, c.fluid.density * g.h**2, g.wall_flags
         )
         md = comm.allreduce(lp.min_distance, op=MPI.MIN)
@@ -385,6 +468,7 @@ class Simulation:
             "div_max": mdiv,
             "mass_spread": spread,
             "interior_cells": n_int,
+            "interior_density": density,
             "min_distance": md if math.isfinite(md) else float("nan"),
             "max_speed": lp.max_speed,
             "wall_time": wall_elapsed,
@@ -488,7 +572,8 @@ class Simulation:
                 left = (c.time.end - lp.t) / max(dt, 1e-300) / max(rate, 1e-9)
                 log(
                     comm,
-                    f"t = {lp.t:.4f} / {c.time.end:g} s  dt = {dt:.3e} s  step {lp.step}  "
+                    f"t = {lp.t:.4f} / {c.time.end:g} s  dt = {dt:.3e} s ({self.dt_limit})  "
+                    f"step {lp.step}  "
                     f"{rate:.1f} steps/s  ~{_fmt_seconds(left)} left  "
                     f"(KSP {res.solve.iterations} its)",
                 )
@@ -556,11 +641,20 @@ class Simulation:
                 self.rebalances += 1
             self.stepper.timers.add("balance", t0)
         dt = self.choose_dt()
+        self.dt_limit_steps[self.dt_limit] = self.dt_limit_steps.get(self.dt_limit, 0) + 1
+        ph = self.physics
+        # leapfrog (scheme "rate"): the velocities live at half steps, so the forces act
+        # over (dt_prev + dt) / 2, and over dt / 2 at the start (docs/method.md section 7)
+        kick = dt if ph.scheme == "paper" else 0.5 * (lp.last_dt + dt)
+        t_c = self.crossing_time()
+        alpha = flip_fraction(ph.scheme, ph.alpha, kick, t_c)
         if lp.step % ALIGN_STEPS == 0:
             self.solver.fresh_setup_next = True
         self.boundary.set_step(lp.t, dt)
         # the smallest particle distance is computed only for a time-series row
-        res = self.stepper.step(dt, want_min_distance=self.timeseries_due(lp.t + dt))
+        res = self.stepper.step(dt, want_min_distance=self.timeseries_due(lp.t + dt),
+                                flip_fraction=alpha, kick=kick)
+        lp.last_dt = dt
         if self.boundary.inflows:
             t0 = time.perf_counter()
             self.inject(lp.t, lp.t + dt)

@@ -41,10 +41,12 @@ class Physics:
     alpha: float
     beta: float
     sph_radius: float  # m
+    fit_radius: float  # m: the least-squares particle pressure's radius
     air_density_ratio: float
     wall_beta_width: float  # m
     noslip: tuple[int, int, int, int]
     sph_velocity_base: str = "grid"  # "grid" or "particle" (docs/method.md section 6)
+    scheme: str = "rate"  # "rate" or "paper": how alpha acts in time (flip_fraction)
 
     @property
     def has_sph(self) -> bool:
@@ -146,6 +148,34 @@ class Stepper:
             alpha, out_u, out_v,
         )
 
+    def move_velocity(self, state: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity (m/s) that moves the particles over dt (s): their own velocity
+        plus the midpoint correction of the grid's, `v_g(x + dt/2 v_g(x)) - v_g(x)`
+        (v_g: the PIC interpolation of the projected v^{n+1}). For a divergence-free v_g
+        the move then keeps the particles' area to O(dt^4) per step, against O(dt^2) for
+        x += dt v (docs/method.md section 6). Sets `move_bad` (reads beyond the ghosts)."""
+        p, g = self.parts, self.grid
+        n = p.n
+        u0, v0 = self.work("pic_u0", n), self.work("pic_v0", n)
+        u1, v1 = self.work("pic_u1", n), self.work("pic_v1", n)
+        xm, ym = self.work("mid_x", n), self.work("mid_y", n)
+        gi0, gj0 = g.origin
+        bad = gimp.g2p(p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
+                       state, 0.0, u0, v0)
+        np.multiply(u0, 0.5 * dt, out=xm)
+        xm += p.x[:n]
+        np.multiply(v0, 0.5 * dt, out=ym)
+        ym += p.y[:n]
+        bad += gimp.g2p(xm, ym, u0, v0, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
+                        state, 0.0, u1, v1)
+        mu, mv = self.work("move_u", n), self.work("move_v", n)
+        np.subtract(u1, u0, out=mu)
+        mu += p.u[:n]
+        np.subtract(v1, v0, out=mv)
+        mv += p.v[:n]
+        self.move_bad = int(bad)
+        return mu, mv
+
     def _gauge_closed(self, state: np.ndarray) -> None:
         """Pressure gauge of a closed tank (the solve fixes no level; docs/method.md):
         the light phase's hydrostatic pressure is set to 0 on average, as the open side
@@ -162,10 +192,19 @@ class Stepper:
             local_min = float(p.p.min()) if p.n else math.inf
             p.p[:] -= comm.allreduce(local_min, op=MPI.MIN)
 
-    def step(self, dt: float, want_min_distance: bool = True) -> StepResult:
-        """Advance by dt (s). Collective. The smallest particle distance (a diagnostic of
-        the time series) costs a scalar pass over the neighbours: only if wanted."""
+    def step(self, dt: float, want_min_distance: bool = True,
+             flip_fraction: float | None = None, kick: float | None = None) -> StepResult:
+        """Move the particles by dt (s). Collective. The smallest particle distance (a
+        diagnostic of the time series) costs a scalar pass over the neighbours: only if
+        wanted. `flip_fraction`: the FLIP fraction of eq. 4 for this step
+        (flip_fraction()); None = physics.alpha, the paper's per-step value. `kick` (s):
+        the time over which the forces change the velocities (the grid step, eq. 8);
+        None = dt. The leapfrog of scheme "rate" gives (dt_prev + dt) / 2, half a step
+        at the start (docs/method.md section 7)."""
         g, p, ph, T = self.grid, self.parts, self.phys, self.timers
+        alpha = ph.alpha if flip_fraction is None else flip_fraction
+        dt_move = dt
+        dt = dt if kick is None else kick
         t0 = time.perf_counter()
         acc, bad = self.transfer_to_grid()
         t0 = T.add("p2g", t0)
@@ -201,17 +240,17 @@ class Stepper:
             du, dv = self.work("du", n), self.work("dv", n)
             bad += gimp.g2p_with_increment(
                 p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, state,
-                ph.alpha, u_mpm, v_mpm, self.solver.faces, poisson.FA_USTAR,
+                alpha, u_mpm, v_mpm, self.solver.faces, poisson.FA_USTAR,
                 poisson.FA_VSTAR, du, dv)
         else:
-            bad += self.grid_to_particles(state, ph.alpha, u_mpm, v_mpm)
+            bad += self.grid_to_particles(state, alpha, u_mpm, v_mpm)
         t0 = T.add("g2p", t0)
 
         min_dist = math.inf
         gxa, gya = self.work("gx", n), self.work("gy", n)
         if ph.has_sph:
             bad += sph.ls_pressure(
-                p.x, p.y, n, g.h, ph.sph_radius, gi0, gj0, g.nxc, g.nyc, state, p.p
+                p.x, p.y, n, g.h, ph.fit_radius, gi0, gj0, g.nxc, g.nyc, state, p.p
             )
             if self.light_ref is not None:
                 # gauge: 0 at the free surface (docs/method.md section 6)
@@ -312,8 +351,13 @@ class Stepper:
             g.h,
         )
         keep = self.work("keep", n, np.bool_)
+        mu, mv = p.u, p.v
+        if ph.scheme != "paper":
+            mu, mv = self.move_velocity(state, dt_move)
+            bad += self.move_bad
         removed = advance_particles(
-            p.x, p.y, p.u, p.v, n, dt, self.half_width, g.bkind, lx, ly, g.h, keep
+            p.x, p.y, p.u, p.v, mu, mv, n, dt_move, self.half_width, g.bkind, lx, ly, g.h,
+            keep
         )
         if g.obstacles.shape[0]:
             keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width, self.obstacle_rects)
@@ -323,6 +367,41 @@ class Stepper:
         lost = self.exchanger.migrate(p)
         T.add("migration", t0)
         return StepResult(stats, min_dist, bad, lost, removed)
+
+
+def flip_fraction(scheme: str, alpha: float, dt: float, crossing_time: float) -> float:
+    """The FLIP fraction of eq. 4 for one step of dt (s) (docs/method.md section 5).
+
+    "paper": alpha, once per step whatever dt. "rate": alpha^(dt / crossing_time), so
+    the PIC share relaxes the particle velocity towards the grid's at the rate
+    -ln(alpha) / crossing_time per second, whatever the number of steps;
+    `crossing_time` (s) is the step at CFL 1, h / (U + sqrt(|g| h)); inf (nothing moves,
+    no gravity) gives pure FLIP for that step.
+    """
+    if scheme == "paper" or alpha >= 1.0:
+        return alpha
+    if alpha <= 0.0:
+        return 0.0
+    if not math.isfinite(crossing_time):
+        return 1.0
+    return alpha ** (dt / crossing_time)
+
+
+def sph_stiffness(radius: float, spacing: float, rho0: float, beta: float) -> float:
+    """omega^2 / P (1/(s^2 Pa)) of the fastest lattice mode of the SPH term.
+
+    Under a locally uniform pressure P, eq. 7 (with its lattice factor kappa, weighted by
+    1 - beta in eq. 8) moves a displaced particle lattice as
+    u'' = -(1 - beta) kappa (2 P V / rho0) D(k) u (docs/method.md section 6), so its fastest
+    mode has omega^2 = 2 (1 - beta) kappa P lambda_max / (rho0 s^2), lambda_max the largest
+    eigenvalue of D over the Brillouin zone (unit spacing). `radius` in spacings,
+    `spacing` s in m, rho0 in kg/m^3.
+    """
+    ks = np.linspace(0.0, math.pi, 17)
+    lam = max(float(np.linalg.eigvalsh(sph.lattice_dynamical_matrix(kx, ky, radius))[1])
+              for kx in ks for ky in ks)
+    kappa = sph.lattice_gradient_factor(1.0, radius)
+    return 2.0 * (1.0 - beta) * kappa * lam / (rho0 * spacing * spacing)
 
 
 def light_phase_level(state: np.ndarray, grid: Grid, eps_rho: float,

@@ -230,7 +230,7 @@ def test_a_restart_solves_on_the_direct_solves_stored_band(comm: MPI.Comm,
     from gimp_par.checkpoint import read_checkpoint_meta, restore_checkpoint, write_checkpoint
 
     case = load_case(ROOT / "cases/dam_break_cfl.toml",
-                     [*COARSE_BAND, "pressure.solver=direct", "time.end=1.0"])
+                     [*COARSE_BAND, "pressure.solver=direct", "time.end=3.0"])
     run = Simulation(case, comm)
     fields = ("x", "y", "u", "v", "p")
     differed = 0

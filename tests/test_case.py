@@ -96,11 +96,16 @@ def test_dam_break_matches_the_paper():
 
 
 def test_dam_break_cfl_differs_only_in_the_step():
+    """The same scene and method parameters; the step, and the scheme with its derived
+    pressure fit radius ("paper" for the paper's case, the default "rate" for CFL)."""
     a = load_case(CASES / "dam_break.toml")
     b = load_case(CASES / "dam_break_cfl.toml")
-    assert b.time.dt is None and b.time.cfl == 0.5 and b.time.dt_max == 1e-3
+    assert b.time.dt is None and b.time.cfl == 0.5 and b.time.dt_max == math.inf
     assert not b.time.fixed_dt
-    same = ("tank", "grid", "particles", "fluid", "physics", "method", "output", "probes",
+    assert (a.method.scheme, b.method.scheme) == ("paper", "rate")
+    assert (a.method.pressure_fit_radius, b.method.pressure_fit_radius) == (2.7, 2.0)
+    assert dataclasses.replace(a.method, scheme="rate", pressure_fit_radius=2.0) == b.method
+    same = ("tank", "grid", "particles", "fluid", "physics", "output", "probes",
             "pressure")
     for field in same:
         assert getattr(a, field) == getattr(b, field), field
@@ -122,8 +127,8 @@ def test_defaults():
     assert c.particles.spacing == 0.01 and c.particles.per_cell == 1
     assert c.fluid.density == 1000.0 and c.fluid.blocks[0].u == 0.0
     assert c.physics.gravity == (0.0, -9.8)
-    assert c.method == c.method.__class__(0.9, 0.1, 2.7, 1e-3, 1.5)
-    assert c.time.dt_max == 1e-3 and c.time.dt_min == 1e-9
+    assert c.method == c.method.__class__("rate", 0.9, 0.1, 2.7, 2.0, 1e-3, 1.5)
+    assert c.time.dt_max == math.inf and c.time.dt_min == 1e-9
     assert c.output.interval == 0.5 / 20
     assert c.output.timeseries_interval == 0.5 / 200
     assert c.output.particles and c.output.grid and c.output.progress_interval == 5.0
@@ -578,7 +583,7 @@ def test_case_keys_and_overrides_win_over_the_preset():
     text = PRESET_BASE.format(name="fast") + "dt = 1e-4\n[grid]\ncell_size = 0.00365\n"
     c = parse_case(text, overrides=["method.beta=0.5"])
     assert c.grid.cell_size == 0.00365 and c.time.dt == 1e-4 and c.time.cfl is None
-    assert c.time.dt_max == 1e-3  # the schema default: the preset's step keys need no dt/cfl
+    assert c.time.dt_max == math.inf  # the schema default: the preset's step keys need no dt/cfl
     assert c.method.beta == 0.5 and c.method.alpha == PRESETS["fast"].alpha
     assert dict(c.preset_values) == {"method.alpha": PRESETS["fast"].alpha}
     # a preset chosen on the command line

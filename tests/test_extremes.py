@@ -44,7 +44,7 @@ def check_bounds(sim: Simulation, rows: list[dict]) -> None:
     p = sim.parts
     for r in rows:
         for k, v in r.items():
-            if k not in ("mass_spread", "min_distance"):
+            if k not in ("mass_spread", "interior_density", "min_distance"):
                 assert math.isfinite(v), (k, v)
     assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-12)
     lx, ly = sim.grid.length
@@ -88,25 +88,36 @@ def test_direct_solve_at_density_contrasts_up_to_1e8(comm: MPI.Comm, ratio: floa
     assert rows[-1]["ksp_fallbacks"] == 0
 
 
-def test_cfl_3_stops_with_energy_growth(comm: MPI.Comm) -> None:
-    """CFL 3 is unstable on the coarse dam break: the total energy grows (8.9% measured)
-    and the run stops with the documented energy_growth error, on every rank. (CFL 2
-    gained 5.2% with the paper's sph_radius 2.4 and now stays bounded, below.)"""
-    case = load_case(
-        ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=3", "time.dt_max=0.05"]
-    )
+def test_too_large_fixed_step_stops_with_energy_growth(comm: MPI.Comm) -> None:
+    """A fixed dt of 20 ms on the coarse dam break (10x the explicit SPH term's limit
+    2 / omega at its 2.9 kPa; an adaptive step never takes it) is unstable: the total
+    energy grows (18% measured) and the run stops with the documented energy_growth error,
+    on every rank."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.dt=0.02"])
     sim = Simulation(case, comm, Rows())
     with pytest.raises(SimulationError, match="energy_growth"):
         sim.run(progress=False)
     sim.destroy()
 
 
+def test_cfl_4_stays_bounded(comm: MPI.Comm) -> None:
+    """CFL 4, the largest allowed (CFL 3 gained 8.9% energy before the step had its SPH
+    limit): the SPH limit binds at every step and the run stays bounded."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE, "time.cfl=4"])
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    sim.run(progress=False)
+    check_bounds(sim, out.rows)
+    assert set(sim.dt_limit_steps) == {"sph"}, sim.dt_limit_steps
+    sim.destroy()
+
+
 def test_cfl_2_stays_bounded(comm: MPI.Comm) -> None:
-    run_bounded(comm, ["time.cfl=2", "time.dt_max=0.05"])
+    run_bounded(comm, ["time.cfl=2"])
 
 
 def test_cfl_1_stays_bounded(comm: MPI.Comm) -> None:
-    run_bounded(comm, ["time.cfl=1", "time.dt_max=0.05"])
+    run_bounded(comm, ["time.cfl=1"])
 
 
 def test_coarsest_resolution(comm: MPI.Comm) -> None:

@@ -54,7 +54,7 @@ def test_paper_sph_radius_lets_still_water_drift(comm: MPI.Comm) -> None:
 
 def test_projection_is_divergence_free_and_solver_converges(comm: MPI.Comm) -> None:
     """After each projection |div v| is at solver tolerance; KSP iterations stay bounded."""
-    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_DAM)
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE_DAM, "time.end=1.0"])
     sim = Simulation(case, comm)
     g = sim.grid
     worst, its = 0.0, []

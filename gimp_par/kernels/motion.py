@@ -120,6 +120,8 @@ def advance_particles(
     y: np.ndarray,
     u: np.ndarray,
     v: np.ndarray,
+    mu: np.ndarray,
+    mv: np.ndarray,
     n: int,
     dt: float,
     half_width: float,
@@ -129,14 +131,16 @@ def advance_particles(
     h: float,
     keep: np.ndarray,
 ) -> int:
-    """x += dt v. At a wall the particle's domain stays inside the tank and its velocity
-    into the wall is removed; a particle whose centre crosses an open face leaves the run
-    (keep[a] = False). The boundary face level with the new position decides (bkind,
-    gimp_par/boundary.py). Returns the number removed."""
+    """x += dt (mu, mv): the move's velocity (m/s; the particle velocity (u, v) itself, or
+    it with the midpoint correction of step.py). At a wall the particle's domain stays
+    inside the tank and its velocity (u, v) into the wall is removed; a particle whose
+    centre crosses an open face leaves the run (keep[a] = False). The boundary face level
+    with the new position decides (bkind, gimp_par/boundary.py). Returns the number
+    removed."""
     removed = 0
     for a in range(n):
-        xa = x[a] + dt * u[a]
-        ya = y[a] + dt * v[a]
+        xa = x[a] + dt * mu[a]
+        ya = y[a] + dt * mv[a]
         k = True
         if (half_width <= xa <= lx - half_width) and (half_width <= ya <= ly - half_width):
             x[a] = xa  # clear of every side: no face to look up
