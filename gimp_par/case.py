@@ -112,6 +112,8 @@ class Block:
     omega: float = 0.0  # rad/s: rigid rotation about the block's centre, added to (u, v)
     # 1/s: (du/dx, du/dy, dv/dx, dv/dy) of a linear field about the centre, added to (u, v)
     gradient: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    # m/s: a Taylor-Green cell on the block's rectangle, added to (u, v) (0 = none)
+    taylor_green: float = 0.0
 
     @property
     def y_max(self) -> float:
@@ -656,6 +658,15 @@ SCHEMA: tuple[Table, ...] = (
             "dv/dx (x - xc) + dv/dy (y - yc)`: a shear (`[0, g, 0, 0]`), a strain (`[a, 0, "
             "0, -a]`), a rotation (`[0, -w, w, 0]`) or any mix.", "1/s", each_abs_le(1000.0),
             note="divergence-free: |du/dx + dv/dy| <= 1e-9 max |entry|"),
+        Key("taylor_green_amplitude", FLOAT, 0.0, "An initial Taylor-Green vortex cell "
+            "on the block's rectangle, added to the fields above: with `X = x - x0`, `Y = "
+            "y - y0`, `W = x1 - x0`, `H = y1 - y0`, `u += U sin(pi X / W) cos(pi Y / H)`, "
+            "`v -= U (H / W) cos(pi X / W) sin(pi Y / H)` (divergence-free, no flow "
+            "through the rectangle's sides); 0 = none. A block that fills a closed "
+            "free-slip tank without gravity then starts on an exact Navier-Stokes "
+            "solution whose kinetic energy decays as `exp(-2 nu pi^2 (1/W^2 + 1/H^2) t)` "
+            "(cases/taylor_green.toml, `python -m gimp_par.checks taylor_green`).", "m/s",
+            interval(-1000.0, 1000.0)),
     ), required=True, array=True),
     Table("obstacles", "Solid rectangles inside the tank (walls for the grid and the "
           "particles: zero normal velocity, free slip); default none. Their sides must lie "
@@ -977,7 +988,8 @@ def _build(values: dict[str, Any], source: str, text: str,
                             f"{grad[0] + grad[3]!r} 1/s, allowed |du/dx + dv/dy| <= 1e-9 "
                             "max |entry|")
         block = Block(x0, x1, y0, y1, u, w, amp, lam, float(b["surface_phase"]),
-                      float(b["angular_velocity"]), grad)
+                      float(b["angular_velocity"]), grad,
+                      float(b["taylor_green_amplitude"]))
         if block.n_particles(s) == 0:
             raise CaseError(f"fluid.blocks[{i}]", {"x": [x0, x1], "y": [y0, y1]},
                             "contains no particle lattice point; particle centres are at "

@@ -1,7 +1,7 @@
 """Checks of the scene library against analytic values (the dam break has gimp_par.validate).
 
     python -m gimp_par.checks KIND RUN_DIR
-    # KIND: standing_wave, free_fall, hydrostatic, filling_tank, ritter_outflow
+    # KIND: standing_wave, free_fall, hydrostatic, filling_tank, ritter_outflow, taylor_green
 
 Each check reads a finished run (case.toml with the run's overrides from run.json, and
 timeseries.csv), prints its figures with the tolerance, writes RUN_DIR/checks.json and
@@ -30,6 +30,14 @@ exits 0 when every figure is within its tolerance, 1 when one is not, 2 on bad i
 - ritter_outflow: the outflow rate, the least-squares slope of the fluid volume in the
   tank over 0.3 s to min(end, length / sqrt(g H0)), against Ritter's dam-break discharge
   `(8/27) sqrt(g) H0^(3/2)` (the depth H0 of the first block), at most 3%.
+- taylor_green (one block with a Taylor-Green field filling a closed free-slip tank, no
+  gravity): with viscosity, the kinetic-energy decay rate, minus the least-squares slope
+  of log KE over the time series, against `2 nu pi^2 (1/W^2 + 1/H^2)` (`4 nu (pi/L)^2`
+  in a square), at most 2% (the target at 64 x 64 cells). Reported, not gated, with or
+  without viscosity: the fraction of the initial KE lost over one turnover time W / |U|
+  (or up to the run's end if it is shorter), and with viscosity the part of it beyond
+  the exact solution's loss; without viscosity that whole loss is the scheme's own
+  (numerical) dissipation.
 """
 
 from __future__ import annotations
@@ -51,6 +59,7 @@ HYDROSTATIC_TOLERANCE = 0.01
 FILLING_RISE_TOLERANCE = 0.10  # measured 4.7% at 2 x 2 per cell, h = 5 mm
 FILLING_SETTLED_TOLERANCE = 0.02  # measured 1.1%
 RITTER_TOLERANCE = 0.03  # measured +1.6% at 10 cells of depth, +1.1% at 20
+TAYLOR_GREEN_TOLERANCE = 0.02  # the target at 64 x 64 cells (docs/validation.md)
 
 
 def load_run(run_dir: Path) -> tuple[Case, dict[str, np.ndarray]]:
@@ -205,8 +214,65 @@ def ritter_outflow(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
             "figures": {"outflow_rate_error": (abs(rate - q) / q, RITTER_TOLERANCE)}}
 
 
+def taylor_green(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    blocks = case.fluid.blocks
+    walls = case.tank.walls
+    sides = (walls.left, walls.right, walls.bottom, walls.top)
+    if len(blocks) != 1 or not blocks[0].taylor_green != 0.0:
+        raise CaseError("fluid.blocks", len(blocks), "a Taylor-Green check needs one block "
+                        "with taylor_green_amplitude != 0")
+    b = blocks[0]
+    width, height = b.x1 - b.x0, b.y1 - b.y0
+    tol = 1e-9 * max(case.tank.width, case.tank.height)
+    if (abs(b.x0) > tol or abs(b.y0) > tol or abs(width - case.tank.width) > tol
+            or abs(height - case.tank.height) > tol or b.amplitude > 0.0):
+        raise CaseError("fluid.blocks[0]", {"x": [b.x0, b.x1], "y": [b.y0, b.y1]},
+                        "must fill the tank (a flat block from (0, 0) to (tank.width, "
+                        "tank.height)) for the exact solution")
+    if any(w != "free-slip" for w in sides):
+        raise CaseError("tank.walls", list(sides), "a Taylor-Green check needs four "
+                        "free-slip walls (the exact solution's boundary)")
+    if case.ports:
+        raise CaseError(f"{case.ports[0].kind}s", len(case.ports), "a Taylor-Green check "
+                        "needs a closed tank: no inflow or outflow segments")
+    if case.obstacles:
+        raise CaseError("obstacles", len(case.obstacles), "a Taylor-Green check needs a "
+                        "tank without obstacles")
+    if any(g != 0.0 for g in case.physics.gravity):
+        raise CaseError("physics.gravity", list(case.physics.gravity),
+                        "a Taylor-Green check needs no gravity ([0, 0])")
+    t, ke = ts["time"], ts["kinetic_energy"]
+    if t.size < 5 or not np.all(ke > 0.0):
+        raise CaseError("output.timeseries_interval", case.output.timeseries_interval,
+                        "too coarse or the run too short: fewer than 5 rows with kinetic "
+                        "energy > 0")
+    nu = case.fluid.viscosity / case.fluid.density
+    rate_theory = 2.0 * nu * math.pi ** 2 * (1.0 / width ** 2 + 1.0 / height ** 2)
+    turnover = width / abs(b.taylor_green)
+    t_loss = min(turnover, float(t[-1]))
+    lost = 1.0 - float(np.interp(t_loss, t, ke)) / float(ke[0])
+    result: dict[str, Any] = {
+        "nu_m2_per_s": nu, "turnover_s": turnover, "rows": int(t.size),
+        "energy_lost_over_s": t_loss, "energy_lost": lost,
+    }
+    rate = -float(np.polyfit(t, np.log(ke), 1)[0])
+    result["decay_rate_per_s"] = rate
+    if nu == 0.0:
+        result["figures"] = {}
+        return result
+    lost_theory = 1.0 - math.exp(-rate_theory * t_loss)
+    result.update({"decay_rate_theory_per_s": rate_theory,
+                   "decay_rate_signed_error": (rate - rate_theory) / rate_theory,
+                   "energy_lost_theory": lost_theory,
+                   "energy_lost_beyond_theory": lost - lost_theory})
+    result["figures"] = {"decay_rate_error": (abs(rate - rate_theory) / rate_theory,
+                                              TAYLOR_GREEN_TOLERANCE)}
+    return result
+
+
 CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
-          "filling_tank": filling_tank, "ritter_outflow": ritter_outflow}
+          "filling_tank": filling_tank, "ritter_outflow": ritter_outflow,
+          "taylor_green": taylor_green}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,6 +41,19 @@ class BlockSeed:
     omega: float = 0.0  # rad/s: rigid rotation about the block's centre
     # 1/s: (du/dx, du/dy, dv/dx, dv/dy), a linear field about the block's centre
     gradient: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    # m/s: a Taylor-Green cell on [x0, x1] x [y0, y1], u = U sin(pi X / W) cos(pi Y / H),
+    # v = -U (H / W) cos(pi X / W) sin(pi Y / H), X = x - x0, Y = y - y0
+    taylor_green: float = 0.0
+
+
+def taylor_green_velocity(b: BlockSeed, x: np.ndarray, y: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The block's Taylor-Green field (m/s) at positions (m): zero normal velocity on the
+    rectangle's sides, divergence-free."""
+    w, hgt = b.x1 - b.x0, b.y1 - b.y0
+    ax, ay = math.pi * (x - b.x0) / w, math.pi * (y - b.y0) / hgt
+    amp = b.taylor_green
+    return amp * np.sin(ax) * np.cos(ay), -amp * (hgt / w) * np.cos(ax) * np.sin(ay)
 
 
 class Particles:
@@ -177,6 +190,10 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
             a, c, d, e = b.gradient
             floats[:, 2] = b.u - b.omega * dy + a * dx + c * dy
             floats[:, 3] = b.v + b.omega * dx + d * dx + e * dy
+            if b.taylor_green != 0.0:
+                tu, tv = taylor_green_velocity(b, floats[:, 0], floats[:, 1])
+                floats[:, 2] += tu
+                floats[:, 3] += tv
             floats[:, 5] = density * s * s
             floats[:, 6] = s * s
             ints = np.zeros((cnt, 2), np.int64)

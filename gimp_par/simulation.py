@@ -94,7 +94,7 @@ class Simulation:
         self._ghost_width = ghost_width_for(h, sph_radius)
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
-                      b.omega, b.gradient)
+                      b.omega, b.gradient, b.taylor_green)
             for b in case.fluid.blocks
         ]
         # inflow ids continue after every id the seeding reserves (wavy blocks skip some)
