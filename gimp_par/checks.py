@@ -1,7 +1,7 @@
 """Checks of the scene library against analytic values (the dam break has gimp_par.validate).
 
     python -m gimp_par.checks KIND RUN_DIR
-    # KIND: standing_wave, free_fall, hydrostatic, filling_tank, ritter_outflow
+    # KIND: standing_wave, free_fall, hydrostatic, filling_tank, ritter_outflow, lobovsky
 
 Each check reads a finished run (case.toml with the run's overrides from run.json, and
 timeseries.csv), prints its figures with the tolerance, writes RUN_DIR/checks.json and
@@ -30,6 +30,7 @@ exits 0 when every figure is within its tolerance, 1 when one is not, 2 on bad i
 - ritter_outflow: the outflow rate, the least-squares slope of the fluid volume in the
   tank over 0.3 s to min(end, length / sqrt(g H0)), against Ritter's dam-break discharge
   `(8/27) sqrt(g) H0^(3/2)` (the depth H0 of the first block), at most 3%.
+- lobovsky: the wall pressure of Lobovsky et al. (2014), `lobovsky()` below.
 """
 
 from __future__ import annotations
@@ -205,8 +206,115 @@ def ritter_outflow(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
             "figures": {"outflow_rate_error": (abs(rate - q) / q, RITTER_TOLERANCE)}}
 
 
+# -- Lobovsky et al. (2014): wall pressure of a dam break ------------------------------
+LOBOVSKY_SENSORS = (  # (name, height on the downstream wall (m), reference file)
+    ("sensor1", 0.003, "Lobovsky2014_H300_sensor1_z3mm_pysph.csv"),
+    ("sensor3", 0.030, "Lobovsky2014_H300_sensor3_z30mm_pysph.csv"),
+    ("sensor4", 0.080, "Lobovsky2014_H300_sensor4_z80mm_pysph.csv"),
+)
+LOBOVSKY_GEOMETRY = (0.3, 0.6, 1.61)  # column height H, column length, tank length (m)
+LOBOVSKY_ARRIVAL_THRESHOLD = 0.1  # p/(rho g H): above every pre-impact reading of the data
+#   (at most 0.023, the sensors' offset), below every sensor's plateau (about 0.5)
+LOBOVSKY_PLATEAU = (3.5, 5.5)  # tstar window, from the data only: every sensor's impact peak
+#   has decayed by tstar 3.4, the second impact (the run-up falling back) starts at 5.7-5.8
+LOBOVSKY_ARRIVAL_TOLERANCE = 0.05
+LOBOVSKY_PLATEAU_TOLERANCE = 0.15
+
+
+def first_crossing(t: np.ndarray, y: np.ndarray, level: float) -> float:
+    """The first time (same unit as t) y exceeds level, linear between samples; nan if never."""
+    above = np.flatnonzero(y > level)
+    if above.size == 0:
+        return float("nan")
+    k = int(above[0])
+    if k == 0:
+        return float(t[0])
+    return float(t[k - 1] + (level - y[k - 1]) * (t[k] - t[k - 1]) / (y[k] - y[k - 1]))
+
+
+def window_mean(t: np.ndarray, y: np.ndarray, t0: float, t1: float) -> float:
+    """Time average of the piecewise-linear curve (t, y) over [t0, t1] (t increasing; rows
+    that share a t are a vertical step); nan unless the curve covers the window."""
+    if t.size < 2 or t[0] > t0 or t[-1] < t1:
+        return float("nan")
+    grid = np.union1d(np.clip(t, t0, t1), [t0, t1])
+    # the curve's value on each sub-interval's midpoint (np.interp keeps the last of equal t)
+    mid = 0.5 * (grid[1:] + grid[:-1])
+    return float(np.sum(np.interp(mid, t, y) * np.diff(grid)) / (t1 - t0))
+
+
+def lobovsky_figures(tstar_sim: np.ndarray, p_sim: np.ndarray, tstar_ref: np.ndarray,
+                     p_ref: np.ndarray) -> dict[str, float]:
+    """Arrival (tstar) and plateau mean (p/(rho g H)) of one sensor in the run and the data,
+    and their relative errors; every input is dimensionless."""
+    a_sim = first_crossing(tstar_sim, p_sim, LOBOVSKY_ARRIVAL_THRESHOLD)
+    a_ref = first_crossing(tstar_ref, p_ref, LOBOVSKY_ARRIVAL_THRESHOLD)
+    m_sim = window_mean(tstar_sim, p_sim, *LOBOVSKY_PLATEAU)
+    m_ref = window_mean(tstar_ref, p_ref, *LOBOVSKY_PLATEAU)
+    return {"arrival_sim": a_sim, "arrival_ref": a_ref,
+            "arrival_error": abs(a_sim - a_ref) / a_ref if math.isfinite(a_sim) else math.inf,
+            "plateau_sim": m_sim, "plateau_ref": m_ref,
+            "plateau_error": abs(m_sim - m_ref) / m_ref if math.isfinite(m_sim) else math.inf,
+            "peak_sim": float(np.max(p_sim)), "peak_ref": float(np.max(p_ref))}
+
+
+def lobovsky_series(case: Case, ts: dict[str, np.ndarray]
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per sensor, the run's tstar = t sqrt(g/H) and gauge wall pressure p/(rho g H): the
+    probe's pressure minus the light phase's column above it, eps rho g (H_tank - z), so
+    that still air reads 0 as the sensor does."""
+    col = case.fluid.blocks[0] if case.fluid.blocks else None
+    want = LOBOVSKY_GEOMETRY
+    got = (col.y1 - col.y0, col.x1 - col.x0, case.tank.width) if col else (0.0, 0.0, 0.0)
+    if col is None or col.x0 != 0.0 or col.y0 != 0.0 or not np.allclose(got, want, rtol=1e-9):
+        raise CaseError("fluid.blocks[0]", list(got), f"a Lobovsky check needs the column "
+                        f"H = {want[0]} m, {want[1]} m long at the left wall of a {want[2]} m "
+                        "tank (cases/lobovsky_2014.toml)")
+    g = math.hypot(*case.physics.gravity)
+    rho, eps, height = case.fluid.density, case.method.air_density_ratio, want[0]
+    out = {}
+    for name, z, _ in LOBOVSKY_SENSORS:
+        probe = next((p for p in case.probes if abs(p.x - case.tank.width) < 1e-9
+                      and abs(p.y - z) < 1e-9), None)
+        if probe is None:
+            raise CaseError("probes", [p.name for p in case.probes], f"a Lobovsky check needs a "
+                            f"probe on the downstream wall at [{case.tank.width!r}, {z!r}] "
+                            f"({name})")
+        p = ts[f"p_{probe.name}"] - eps * rho * g * (case.tank.height - z)
+        out[name] = (ts["time"] * math.sqrt(g / height), p / (rho * g * height))
+    return out
+
+
+def lobovsky(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Lobovsky et al. (2014), H = 300 mm: per wall sensor, the arrival of the impact (the
+    first tstar with p/(rho g H) > 0.1, in the run and in the data) within 5%, and the mean
+    p/(rho g H) over tstar 3.5-5.5 (the plateau after the impact) within 15%. The impact
+    peak is printed, not compared (it scatters from run to run in the experiment)."""
+    from gimp_par.validate import load_reference  # refdata reader, gimp_par/refdata only
+
+    series = lobovsky_series(case, ts)
+    tstar_end = float(series["sensor1"][0][-1])
+    if tstar_end < LOBOVSKY_PLATEAU[1]:
+        raise CaseError("time.end", case.time.end, f"too short: reaches tstar {tstar_end:.3f}, "
+                        f"the plateau window ends at tstar {LOBOVSKY_PLATEAU[1]}")
+    result: dict[str, Any] = {"reading": "wall probes (docs/method.md section 8)",
+                              "arrival_threshold_p_over_rho_g_H": LOBOVSKY_ARRIVAL_THRESHOLD,
+                              "plateau_window_tstar": list(LOBOVSKY_PLATEAU),
+                              "removed_particles": int(ts["removed"][-1]) if "removed" in ts
+                              else 0}
+    figures = {}
+    for name, z, fname in LOBOVSKY_SENSORS:
+        ref = load_reference(fname)
+        f = lobovsky_figures(*series[name], ref[:, 0], ref[:, 1])
+        result.update({f"{name}_{k}": v for k, v in f.items() if not k.endswith("error")})
+        figures[f"{name}_arrival_error"] = (f["arrival_error"], LOBOVSKY_ARRIVAL_TOLERANCE)
+        figures[f"{name}_plateau_error"] = (f["plateau_error"], LOBOVSKY_PLATEAU_TOLERANCE)
+    result["figures"] = figures
+    return result
+
+
 CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
-          "filling_tank": filling_tank, "ritter_outflow": ritter_outflow}
+          "filling_tank": filling_tank, "ritter_outflow": ritter_outflow, "lobovsky": lobovsky}
 
 
 def main(argv: list[str] | None = None) -> int:

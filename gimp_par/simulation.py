@@ -391,7 +391,10 @@ class Simulation:
         }
         if c.probes:
             probes = [(pr.name, pr.x, pr.y) for pr in c.probes]
-            vals = diag.probe_pressures(comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc)
+            vals = diag.probe_pressures(
+                comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc, bkind=g.bkind,
+                gravity=c.physics.gravity,
+                rho_floor=c.method.air_density_ratio * c.fluid.density)
             row.update({f"p_{k}": v for k, v in vals.items()})
         lp.ksp_its_since_row = []
         return row
