@@ -272,7 +272,7 @@ def lobovsky_series(case: Case, ts: dict[str, np.ndarray]
                         "tank (cases/lobovsky_2014.toml)")
     g = math.hypot(*case.physics.gravity)
     rho, eps, height = case.fluid.density, case.method.air_density_ratio, want[0]
-    out = {}
+    found = {}
     for name, z, _ in LOBOVSKY_SENSORS:
         probe = next((p for p in case.probes if abs(p.x - case.tank.width) < 1e-9
                       and abs(p.y - z) < 1e-9), None)
@@ -280,7 +280,10 @@ def lobovsky_series(case: Case, ts: dict[str, np.ndarray]
             raise CaseError("probes", [p.name for p in case.probes], f"a Lobovsky check needs a "
                             f"probe on the downstream wall at [{case.tank.width!r}, {z!r}] "
                             f"({name})")
-        p = ts[f"p_{probe.name}"] - eps * rho * g * (case.tank.height - z)
+        found[name] = (probe.name, z)
+    out = {}
+    for name, (probe_name, z) in found.items():
+        p = ts[f"p_{probe_name}"] - eps * rho * g * (case.tank.height - z)
         out[name] = (ts["time"] * math.sqrt(g / height), p / (rho * g * height))
     return out
 
@@ -303,7 +306,7 @@ def lobovsky(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
                               "removed_particles": int(ts["removed"][-1]) if "removed" in ts
                               else 0}
     figures = {}
-    for name, z, fname in LOBOVSKY_SENSORS:
+    for name, _, fname in LOBOVSKY_SENSORS:
         ref = load_reference(fname)
         f = lobovsky_figures(*series[name], ref[:, 0], ref[:, 1])
         result.update({f"{name}_{k}": v for k, v in f.items() if not k.endswith("error")})

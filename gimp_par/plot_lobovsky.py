@@ -45,7 +45,8 @@ def plot(out: Path, runs: list[Path]) -> None:
         ax.set_title(f"{name}: z = {z * 1e3:g} mm on the downstream wall", fontsize=10)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel("tstar = t sqrt(g / H)   (shaded: plateau window; dotted: arrival threshold)")
+    axes[-1].set_xlabel("tstar = t sqrt(g / H)   (shaded: plateau window; "
+                        "dotted: arrival threshold)")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT, Rows
 from mpi4py import MPI
 
 from gimp_par import checks
@@ -20,8 +21,6 @@ from gimp_par.diagnostics import probe_pressures
 from gimp_par.kernels.gimp import N_STATE, S_MC, S_P
 from gimp_par.simulation import Simulation
 from gimp_par.validate import load_reference
-
-from helpers import ROOT, Rows
 
 RHO, G, EPS = 1000.0, 9.81, 1e-3
 NX, NY, H = 12, 10, 0.01  # cells, cell size (m): a 0.12 x 0.1 m tank
@@ -92,7 +91,8 @@ def test_wall_probe_reads_a_stagnation_peak(comm: MPI.Comm) -> None:
     def field(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return p0 - k * (x - WIDTH) ** 2 + 0.0 * y
 
-    probes = [("wall", WIDTH, 0.05), ("quarter", WIDTH - H / 4, 0.05), ("centre", WIDTH - H / 2, 0.05)]
+    probes = [("wall", WIDTH, 0.05), ("quarter", WIDTH - H / 4, 0.05),
+              ("centre", WIDTH - H / 2, 0.05)]
     got = _probe_on_split(comm, field, probes, gravity=(0.0, 0.0))
     assert got["wall"] == pytest.approx(p0, rel=1e-12)
     assert got["quarter"] == pytest.approx(p0 - k * (H / 4) ** 2, rel=1e-12)
