@@ -2,6 +2,9 @@
 
 Runs on 1 rank and under `mpiexec -n 2`: the synthetic-field probe tests split the cells
 between the ranks of the run themselves; the hydrostatic run uses the solver's split.
+With the earlier reading (a coordinate beyond the last cell centre clamped to it, i.e. the
+cell centre half a cell from the wall) the hydrostatic, stagnation, open-side and
+hydrostatic-run tests fail; the split test passes with either reading.
 """
 
 from __future__ import annotations
