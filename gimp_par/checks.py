@@ -269,6 +269,7 @@ def taylor_green(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
                    "energy_lost_beyond_theory": lost - lost_theory})
     result["figures"] = {"decay_rate_error": (abs(rate - rate_theory) / rate_theory,
                                               TAYLOR_GREEN_TOLERANCE)}
+    return result
 
 
 # -- Lobovsky et al. (2014): wall pressure of a dam break ------------------------------

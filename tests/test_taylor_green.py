@@ -59,7 +59,8 @@ def test_taylor_green_field_is_seeded(comm: MPI.Comm) -> None:
 @pytest.mark.parametrize("scheme", [
     "paper",
     pytest.param("rate", marks=pytest.mark.xfail(
-        strict=True, reason="viscous decay 9.9% short at 16 x 16 (docs/convergence.md)")),
+        strict=True, raises=AssertionError,
+        reason="viscous decay 9.9% short at 16 x 16 (docs/convergence.md)")),
 ])
 def test_decay_rate_against_theory(comm: MPI.Comm, scheme: str) -> None:
     """16 x 16 cells, 0.5 s: the least-squares decay rate of log KE within COARSE_TOLERANCE
