@@ -371,6 +371,8 @@ class Simulation:
         """Fixed dt, or CFL: the smallest of step_limits(); its name is `dt_limit`."""
         tc = self.case.time
         remaining = tc.end - self.loop.t
+        if remaining <= 0.0:
+            raise RuntimeError(f"no step left: t = {self.loop.t!r} s is time.end = {tc.end!r} s")
         if tc.dt is not None:
             dt = tc.dt
             self.dt_limit = "fixed"

@@ -118,7 +118,7 @@ def _global_state(sim: Simulation) -> tuple[dict[str, np.ndarray], np.ndarray, n
 @pytest.mark.skipif(MPI.COMM_WORLD.Get_size() < 2, reason="a re-split needs >= 2 ranks")
 def test_relayout_moves_particles_state_and_pressure_exactly(comm: MPI.Comm) -> None:
     case = load_case(ROOT / "cases/dam_break_cfl.toml",
-                     COARSE_DAM + ["parallel.load_balance=cells"])
+                     COARSE_DAM + ["parallel.load_balance=cells", "time.end=2.0"])
     sim = Simulation(case, comm)
     for _ in range(20):
         sim.advance()
@@ -150,8 +150,8 @@ def test_particle_weighted_split_gives_the_same_flow(comm: MPI.Comm) -> None:
     runs = []
     for extra in (["parallel.load_balance=cells"],
                   ["parallel.load_balance=particles", "parallel.particle_cost=100"]):
-        sim = Simulation(load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_DAM + extra),
-                         comm)
+        sim = Simulation(load_case(ROOT / "cases/dam_break_cfl.toml",
+                                   [*COARSE_DAM, "time.end=2.0", *extra]), comm)
         for _ in range(120):
             sim.advance()
         runs.append((_global_state(sim)[0], sim.grid.ownership))
