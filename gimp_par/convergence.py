@@ -22,13 +22,12 @@ import argparse
 import json
 import math
 import sys
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from gimp_par.case import apply_overrides
+from gimp_par.case import parse_case
 from gimp_par.validate import (
     MM_FRONT,
     MM_HEIGHT,
@@ -74,10 +73,9 @@ def load_run(run_dir: Path) -> tuple[RunCurves, tuple[np.ndarray, np.ndarray]]:
     if ts["time"][-1] < max(ft[-1], ht[-1]) * (1 - 1e-9):
         raise ValueError(f"{run_dir}: ends at t = {ts['time'][-1]:g} s, before the last "
                          f"compared point ({max(ft[-1], ht[-1]):.4g} s)")
-    data = apply_overrides(tomllib.loads(text), overrides)
-    h = float(data["grid"]["cell_size"])
-    tdata = data.get("time", {})
-    label = f"dt {tdata['dt']:g}" if "dt" in tdata else f"CFL {tdata.get('cfl', '?')}"
+    case = parse_case(text, overrides=overrides)  # presets resolved
+    h = case.grid.cell_size
+    label = f"dt {case.time.dt:g}" if case.time.fixed_dt else f"CFL {case.time.cfl:g}"
     curves = RunCurves(run_dir.name, h, label, np.interp(ft, ts["time"], ts["front"]),
                        np.interp(ht, ts["time"], ts["height"]))
     return curves, (ft, ht)
