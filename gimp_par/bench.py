@@ -293,7 +293,7 @@ def run_benchmark(
             "pressure_solver": case.pressure.solver,
             "spacing_m": case.particles.spacing,
             "sim_time_end_s": sim.loop.t,
-            "dt_last_s": sim._last_dt if done or warm_done else 0.0,
+            "dt_last_s": sim.loop.last_dt if done or warm_done else 0.0,
             "phases": {name: per(phase_max[name]) for name in names},
             "phases_total": per(total_s),
             "other": {"health_allreduce": per(health_s), "sort": per(sort_s)},

@@ -11,7 +11,7 @@ reverse scatter-add and the ghost fill exchange the strips each rank shares with
 (at most 8) neighbours, planned once from the DMDA's boxes, and never pass over the
 owned part. Through PETSc's global vectors (DMLocalToGlobal, DMGlobalToLocal) they cost
 three passes over the whole local array each: 0.6-0.7 ms of a 5 ms step of the paper's
-dam break on 2 ranks (docs/performance.md, eighth session).
+dam break on 2 ranks (docs/performance.md).
 """
 
 from __future__ import annotations

@@ -537,7 +537,7 @@ class PressureSolver:
         Cholesky factor has the fewest nonzeros (the first on a tie; it depends on the
         pattern only, so the choice is deterministic). Nested dissection wins on a
         compact block, quotient minimum degree on a thin spread one, whose factorisation
-        it makes about 15% cheaper (docs/performance.md, seventh session). The fill is
+        it makes about 15% cheaper (docs/performance.md). The fill is
         counted from the pattern (kernels/fill.py): no trial factorisation. With an
         ordering or another preconditioner named in the options: the block's own order."""
         n = pattern.getSize()[0]

@@ -149,7 +149,6 @@ class Simulation:
         self.stop_requested = False
         self.wall_checkpoint_due = False
         self._next_wall_checkpoint = math.inf
-        self._last_dt = 0.0
         self.dt_limit = ""  # what bound the last step (choose_dt)
         self.dt_limit_steps: dict[str, int] = {}  # steps bound by each limit, this run
         self.rebalances = 0
@@ -323,13 +322,16 @@ class Simulation:
         p.permute(np.argsort(key, kind="stable"))
 
     # -- time step control -------------------------------------------------------------
+    def flow_speed(self) -> float:
+        """U (m/s): the fastest particle of the last step or the fastest inflow."""
+        return max(self.loop.max_speed, self.boundary.max_inflow_speed)
+
     def crossing_time(self) -> float:
         """The step at CFL 1 of the grid, h / (U + sqrt(|g| h)) (s; inf if nothing moves
-        and there is no gravity), U the fastest particle or inflow: the time scale of the
-        FLIP/PIC rate (step.flip_fraction)."""
+        and there is no gravity): the time scale of the FLIP/PIC rate
+        (step.flip_fraction)."""
         h = self.grid.h
-        speed = max(self.loop.max_speed, self.boundary.max_inflow_speed)
-        den = speed + math.sqrt(self._g_abs * h)
+        den = self.flow_speed() + math.sqrt(self._g_abs * h)
         return h / den if den > 0.0 else math.inf
 
     def initial_pressure_bound(self) -> float:
@@ -354,7 +356,7 @@ class Simulation:
         pressure; the explicit viscosity `h^2 / (4 nu)`; time.dt_max. CFL mode only."""
         tc, h = self.case.time, self.grid.h
         s = self.case.particles.spacing
-        speed = max(self.loop.max_speed, self.boundary.max_inflow_speed)
+        speed = self.flow_speed()
         limits = {"cfl_grid": tc.cfl * self.crossing_time()}
         if s < h * (1 - 1e-9) and speed > 0.0:
             limits["cfl_particles"] = tc.cfl * s / speed
@@ -452,7 +454,7 @@ class Simulation:
         its = lp.ksp_its_since_row or [0]
         row: dict[str, float | int] = {
             "time": lp.t,
-            "dt": self._last_dt,
+            "dt": lp.last_dt,
             "step": lp.step,
             "front": front,
             "height": height,
@@ -553,7 +555,6 @@ class Simulation:
         out = self.output
         t_start = time.perf_counter()
         next_progress = t_start + c.output.progress_interval if progress else math.inf
-        self._last_dt = 0.0
         snap_dt = c.output.interval
         ck_dt, ck_wall = c.output.checkpoint_interval, c.output.checkpoint_wall_interval
         if ck_wall > 0:
@@ -568,7 +569,7 @@ class Simulation:
             if max_steps is not None and lp.step >= max_steps:
                 break
             res = self.advance()
-            dt = self._last_dt
+            dt = lp.last_dt
             self._record(out, time.perf_counter() - t_start, snap_dt)
             self._maybe_checkpoint(ck_dt, ck_wall)
             now = time.perf_counter()
@@ -647,26 +648,17 @@ class Simulation:
             self.stepper.timers.add("balance", t0)
         dt = self.choose_dt()
         self.dt_limit_steps[self.dt_limit] = self.dt_limit_steps.get(self.dt_limit, 0) + 1
-        ph = self.physics
-        # leapfrog (scheme "rate"): the velocities live at half steps, so the forces act
-        # over (dt_prev + dt) / 2, and over dt / 2 at the start (docs/method.md section 7)
-        kick = dt if ph.scheme == "paper" else 0.5 * (lp.last_dt + dt)
-        t_c = self.crossing_time()
-        alpha = flip_fraction(ph.scheme, ph.alpha, kick, t_c)
         if lp.step % ALIGN_STEPS == 0:
             self.solver.fresh_setup_next = True
         self.boundary.set_step(lp.t, dt)
         # the smallest particle distance is computed only for a time-series row
-        res = self.stepper.step(dt, want_min_distance=self.timeseries_due(lp.t + dt),
-                                flip_fraction=alpha, kick=kick)
-        lp.last_dt = dt
+        res = self.take_step(dt, want_min_distance=self.timeseries_due(lp.t + dt))
         if self.boundary.inflows:
             t0 = time.perf_counter()
             self.inject(lp.t, lp.t + dt)
             self.stepper.timers.add("inflow", t0)
         lp.t += dt
         lp.step += 1
-        self._last_dt = dt
         lp.last_stats = res.solve
         lp.ksp_its_since_row.append(res.solve.iterations)
         lp.min_distance = res.min_distance
@@ -680,6 +672,19 @@ class Simulation:
         if lp.step % ALIGN_STEPS == 0:
             self.sort_particles()
             self.stepper.timers.add("sort", t0)
+        return res
+
+    def take_step(self, dt: float, want_min_distance: bool = True) -> StepResult:
+        """The stepper's step of dt (s) with this scheme's FLIP fraction and kick; records
+        dt as `loop.last_dt`. Collective. Leapfrog (scheme "rate"): the velocities live at
+        half steps, so the forces act over (dt_prev + dt) / 2, over dt / 2 at the start
+        (docs/method.md section 7)."""
+        lp, ph = self.loop, self.physics
+        kick = dt if ph.scheme == "paper" else 0.5 * (lp.last_dt + dt)
+        alpha = flip_fraction(ph.scheme, ph.alpha, kick, self.crossing_time())
+        res = self.stepper.step(dt, want_min_distance=want_min_distance,
+                                flip_fraction=alpha, kick=kick)
+        lp.last_dt = dt
         return res
 
     def timeseries_due(self, t: float) -> bool:

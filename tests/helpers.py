@@ -9,7 +9,7 @@ from mpi4py import MPI
 
 from gimp_par.case import load_case
 from gimp_par.simulation import Simulation
-from gimp_par.step import flip_fraction, light_phase_reference
+from gimp_par.step import light_phase_reference
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -72,9 +72,7 @@ def advance(sim: Simulation, steps: int) -> float:
     dt = 0.0
     for _ in range(steps):
         dt = sim.choose_dt()
-        ph = sim.physics
-        res = sim.stepper.step(dt, flip_fraction=flip_fraction(ph.scheme, ph.alpha, dt,
-                                                               sim.crossing_time()))
+        res = sim.take_step(dt)
         sim.loop.t += dt
         sim.loop.step += 1
         sim.check_health(res.lost, res.out_of_array, res.removed)

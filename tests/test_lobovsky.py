@@ -19,7 +19,7 @@ from helpers import ROOT, Rows
 from mpi4py import MPI
 
 from gimp_par import checks
-from gimp_par.case import load_case, parse_case
+from gimp_par.case import load_case
 from gimp_par.diagnostics import probe_pressures
 from gimp_par.kernels.gimp import N_STATE, S_MC, S_P
 from gimp_par.simulation import Simulation
@@ -136,41 +136,20 @@ def test_probe_reading_does_not_depend_on_the_split(comm: MPI.Comm) -> None:
     assert split == pytest.approx(alone, rel=1e-14, abs=1e-12)
 
 
-HYDRO = f"""
-name = "hydro_wall"
-[tank]
-width = 0.2
-height = 0.3
-[tank.walls]
-top = "open"
-[grid]
-cell_size = 0.01
-[particles]
-spacing = 0.01
-[[fluid.blocks]]
-x = [0.0, 0.2]
-y = [0.0, 0.2]
-[physics]
-gravity = [0.0, -{G}]
-[time]
-cfl = 0.5
-end = 0.2
-[output]
-timeseries_interval = 0.02
-[probes]
-wall_3mm = [0.2, 0.003]
-wall_50mm = [0.2, 0.05]
-centre_3mm = [0.195, 0.005]
-floor = [0.1, 0.0]
-floor_centre = [0.105, 0.005]
-"""
+# cases/hydrostatic.toml (0.2 m of still water in a 0.2 x 0.3 m open tank) at h = 1 cm,
+# 0.2 s, with probes on the wall, on the floor and at the cell centres half a cell away
+HYDRO = ["grid.cell_size=0.01", "particles.spacing=0.01", f"physics.gravity=[0.0, -{G}]",
+         "time.end=0.2", "output.timeseries_interval=0.02",
+         "probes.wall_3mm=[0.2, 0.003]", "probes.wall_50mm=[0.2, 0.05]",
+         "probes.centre_3mm=[0.195, 0.005]", "probes.floor=[0.1, 0.0]",
+         "probes.floor_centre=[0.105, 0.005]"]
 
 
 def test_wall_probe_in_a_hydrostatic_tank_run(comm: MPI.Comm) -> None:
     """A run of still water (0.2 m, h = 1 cm, 0.2 s, on the run's ranks): the wall and
     floor probes read rho g (H - z) + eps rho g (H_tank - H) within 0.3%, while the cell
     centres half a cell from them are off by rho g (h/2 - z) (0.8% and 2.5%)."""
-    case = parse_case(HYDRO)
+    case = load_case(ROOT / "cases/hydrostatic.toml", HYDRO)
     out = Rows()
     sim = Simulation(case, comm, out)
     sim.run(progress=False)

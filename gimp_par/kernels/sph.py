@@ -158,7 +158,7 @@ def ls_pressure(x, y, n, h, radius, gi0, gj0, nxc, nyc, state, out_p):
             # branch-free: the quintic's pieces clipped with max(., 0) are 0 beyond the
             # radius, a cell without mass gets weight 0, and the loop only loads, so its
             # reassociated sums vectorise (1.37x faster than the branchy loop here,
-            # docs/performance.md, eighth session)
+            # docs/performance.md)
             for i in range(i_lo, i_hi + 1):
                 dx = (i + 0.5) * h - xa
                 w = sigma * _w_clipped(math.sqrt(dx * dx + dy * dy) * inv_hs)
@@ -247,11 +247,11 @@ def build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cell_start, cell_order):
 # lattice, 2.0-2.9x on a lattice jittered by 0.3 spacing (docs/performance.md).
 # Each pair of real particles is evaluated once, for both (a bin meets itself, its
 # east neighbour and the row of 3 bins above it): half the kernel evaluations, 1.5x
-# faster than visiting the 3 x 3 bins of every particle (seventh session). The pair loop
+# faster than visiting the 3 x 3 bins of every particle (docs/performance.md). The pair loop
 # is one scalar loop (_SCALAR, no reassociation): its ranges are short, and on an
 # Ice Lake (AVX-512) machine three loops with vectorised sums were 1.65x slower
 # (developed dam break, 3,200 particles: 1.89 against 1.13-1.17 ms; a/h 160 at 4 x 4
-# per cell, the SPH phase 296 against 212 ms; docs/performance.md, eighth session).
+# per cell, the SPH phase 296 against 212 ms; docs/performance.md).
 # The wall images' row sums are inlined into it and follow its flags.
 
 
