@@ -148,12 +148,14 @@ class Stepper:
             alpha, out_u, out_v,
         )
 
-    def move_velocity(self, state: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def move_velocity(self, state: np.ndarray, dt: float
+                      ) -> tuple[np.ndarray, np.ndarray, int]:
         """The velocity (m/s) that moves the particles over dt (s): their own velocity
         plus the midpoint correction of the grid's, `v_g(x + dt/2 v_g(x)) - v_g(x)`
         (v_g: the PIC interpolation of the projected v^{n+1}). For a divergence-free v_g
         the move then keeps the particles' area to O(dt^4) per step, against O(dt^2) for
-        x += dt v (docs/method.md section 6). Sets `move_bad` (reads beyond the ghosts)."""
+        x += dt v (docs/method.md section 6). Also returns the count of reads beyond the
+        ghosts (0 = fine)."""
         p, g = self.parts, self.grid
         n = p.n
         u0, v0 = self.work("pic_u0", n), self.work("pic_v0", n)
@@ -173,8 +175,7 @@ class Stepper:
         mu += p.u[:n]
         np.subtract(v1, v0, out=mv)
         mv += p.v[:n]
-        self.move_bad = int(bad)
-        return mu, mv
+        return mu, mv, int(bad)
 
     def _gauge_closed(self, state: np.ndarray) -> None:
         """Pressure gauge of a closed tank (the solve fixes no level; docs/method.md):
@@ -353,8 +354,8 @@ class Stepper:
         keep = self.work("keep", n, np.bool_)
         mu, mv = p.u, p.v
         if ph.scheme != "paper":
-            mu, mv = self.move_velocity(state, dt_move)
-            bad += self.move_bad
+            mu, mv, far = self.move_velocity(state, dt_move)
+            bad += far
         removed = advance_particles(
             p.x, p.y, p.u, p.v, mu, mv, n, dt_move, self.half_width, g.bkind, lx, ly, g.h,
             keep
