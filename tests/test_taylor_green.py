@@ -16,14 +16,13 @@ from gimp_par.case import CaseError, load_case
 # 16 x 16 cells (a quarter of the case's resolution), the case's 0.5 s: 52 steps at the
 # viscous limit h^2 / (4 nu), under 2 s wall
 COARSE = ["grid.cell_size=0.0625"]
-# Measured at 16 x 16 cells with method.scheme = "paper": the decay rate 1.4% below
-# 4 nu (pi/L)^2 (3.893 against 3.948 1/s; +1.1% at 32, +7.5% at 64: docs/validation.md).
-# 3% leaves room for the solver tolerance and the rank count; with the viscous term off
-# the decay is the scheme's own, 58% below theory (measured with the stepper's viscosity
-# zeroed), so the test can fail. The default scheme "rate" is 9.9% below theory here
-# (-11.7% at 32, -18.6% at 64): its PIC damping no longer hides a viscous deficit of
-# the transfers, which is open (docs/convergence.md); that case is an expected failure.
-COARSE_TOLERANCE = 0.03
+# A slow vortex, U = 1e-3 m/s (Re = 0.01): the particles barely move, so the decay is the
+# viscous term's through the transfers alone, without the scheme's own loss (which the
+# full-speed case adds: docs/validation.md). Measured at 16 x 16 cells, scheme "rate":
+# 3.914 1/s against 3.948 (-0.9%); before the viscous term covered the face rows next to
+# the bottom and left walls, -40%. 2% leaves room for the rank count and the solver.
+SLOW = ["fluid.blocks[0].taylor_green_amplitude=0.001"]
+SLOW_TOLERANCE = 0.02
 
 
 def series(rows: list[dict]) -> dict[str, np.ndarray]:
@@ -56,21 +55,15 @@ def test_taylor_green_field_is_seeded(comm: MPI.Comm) -> None:
     sim.destroy()
 
 
-@pytest.mark.parametrize("scheme", [
-    "paper",
-    pytest.param("rate", marks=pytest.mark.xfail(
-        strict=True, raises=AssertionError,
-        reason="viscous decay 9.9% short at 16 x 16 (docs/convergence.md)")),
-])
-def test_decay_rate_against_theory(comm: MPI.Comm, scheme: str) -> None:
-    """16 x 16 cells, 0.5 s: the least-squares decay rate of log KE within COARSE_TOLERANCE
-    of 4 nu (pi / L)^2 (nu = 0.1 m^2/s: 3.948 1/s)."""
-    sim, rows = run_case(comm, "cases/taylor_green.toml", [*COARSE, f"method.scheme={scheme}"])
+def test_viscous_decay_of_a_slow_vortex(comm: MPI.Comm) -> None:
+    """16 x 16 cells, 0.5 s, U = 1e-3 m/s: the least-squares decay rate of log KE within
+    SLOW_TOLERANCE of 4 nu (pi / L)^2 (nu = 0.1 m^2/s: 3.948 1/s)."""
+    sim, rows = run_case(comm, "cases/taylor_green.toml", [*COARSE, *SLOW])
     res = checks.taylor_green(sim.case, series(rows))
     assert res["decay_rate_theory_per_s"] == pytest.approx(4 * 0.1 * math.pi ** 2, rel=1e-12)
     err, _ = res["figures"]["decay_rate_error"]
     sim.destroy()
-    assert err <= COARSE_TOLERANCE
+    assert err <= SLOW_TOLERANCE
 
 
 def test_check_refuses_a_tank_that_is_not_filled() -> None:

@@ -136,18 +136,30 @@ def face_velocities(
                     faces[jl, il, FA_UW] = 1.0
                 else:
                     us = u_old + dt * gx
-                    if nu > 0.0 and m > 0.0 and 0 < il < gnx - 1 and 0 < jl < gny - 1:
+                    # the Laplacian's neighbours: beyond the tank's side, the mirror
+                    # rule; a prescribed face (wall, inflow, obstacle), its velocity; else
+                    # the P2G mixture, if the local array holds it (a rank's outer ghost
+                    # row does not: no viscous term there, the owner computes that face)
+                    if nu > 0.0 and m > 0.0 and (i + 1 > nxc or il + 1 < gnx) and (
+                            i == 0 or il > 0) and (j + 1 >= nyc or jl + 1 < gny) and (
+                            j == 0 or jl > 0):
                         uc = u_old
-                        ue = (
-                            prev_mix(acc, prev, jl, il + 1, F_MU, F_PU, S_UNEW, air_mass)
-                            if i + 1 <= nxc
-                            else uc
-                        )
-                        uw = (
-                            prev_mix(acc, prev, jl, il - 1, F_MU, F_PU, S_UNEW, air_mass)
-                            if i - 1 >= 0
-                            else uc
-                        )
+                        if i + 1 > nxc:
+                            ue = uc
+                        elif i + 1 == nxc and bkind[1, j] == 1:
+                            ue = bvel[1, j]
+                        elif has_obstacles and u_face_solid(i + 1, j, obstacles):
+                            ue = 0.0
+                        else:
+                            ue = prev_mix(acc, prev, jl, il + 1, F_MU, F_PU, S_UNEW, air_mass)
+                        if i == 0:
+                            uw = uc
+                        elif i - 1 == 0 and bkind[0, j] == 1:
+                            uw = bvel[0, j]
+                        elif has_obstacles and u_face_solid(i - 1, j, obstacles):
+                            uw = 0.0
+                        else:
+                            uw = prev_mix(acc, prev, jl, il - 1, F_MU, F_PU, S_UNEW, air_mass)
                         if j + 1 < nyc:
                             un = prev_mix(acc, prev, jl + 1, il, F_MU, F_PU, S_UNEW, air_mass)
                         else:
@@ -189,18 +201,26 @@ def face_velocities(
                     faces[jl, il, FA_VW] = 1.0
                 else:
                     vs = v_old + dt * gy
-                    if nu > 0.0 and m > 0.0 and 0 < il < gnx - 1 and 0 < jl < gny - 1:
+                    if nu > 0.0 and m > 0.0 and (j + 1 > nyc or jl + 1 < gny) and (
+                            j == 0 or jl > 0) and (i + 1 >= nxc or il + 1 < gnx) and (
+                            i == 0 or il > 0):
                         vc = v_old
-                        vn = (
-                            prev_mix(acc, prev, jl + 1, il, F_MV, F_PV, S_VNEW, air_mass)
-                            if j + 1 <= nyc
-                            else vc
-                        )
-                        v_s = (
-                            prev_mix(acc, prev, jl - 1, il, F_MV, F_PV, S_VNEW, air_mass)
-                            if j - 1 >= 0
-                            else vc
-                        )
+                        if j + 1 > nyc:
+                            vn = vc
+                        elif j + 1 == nyc and bkind[3, i] == 1:
+                            vn = bvel[3, i]
+                        elif has_obstacles and v_face_solid(i, j + 1, obstacles):
+                            vn = 0.0
+                        else:
+                            vn = prev_mix(acc, prev, jl + 1, il, F_MV, F_PV, S_VNEW, air_mass)
+                        if j == 0:
+                            v_s = vc
+                        elif j - 1 == 0 and bkind[2, i] == 1:
+                            v_s = bvel[2, i]
+                        elif has_obstacles and v_face_solid(i, j - 1, obstacles):
+                            v_s = 0.0
+                        else:
+                            v_s = prev_mix(acc, prev, jl - 1, il, F_MV, F_PV, S_VNEW, air_mass)
                         if i + 1 < nxc:
                             ve = prev_mix(acc, prev, jl, il + 1, F_MV, F_PV, S_VNEW, air_mass)
                         else:
