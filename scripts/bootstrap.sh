@@ -68,6 +68,13 @@ if ! have matplotlib pytest ruff hypothesis; then
   log "installing matplotlib, pytest, ruff, hypothesis"
   pipi matplotlib pytest ruff hypothesis
 fi
+# libmpi_yield: lets waiting ranks yield their core, for runs with more ranks than cores
+# (scripts/mpirun.sh; a second with a C compiler)
+yield_lib=$venv/lib/libmpi_yield.so
+if [ ! -f "$yield_lib" ] || [ "$root/scripts/mpi_yield.c" -nt "$yield_lib" ]; then
+  log "building libmpi_yield (scripts/mpi_yield.c)"
+  mpicc.mpich -O2 -shared -fPIC -o "$yield_lib" "$root/scripts/mpi_yield.c"
+fi
 # gimp_par itself, editable, without touching the pinned stack
 installed_at=$(cd / && "$py" -c 'import gimp_par, os; print(os.path.dirname(os.path.dirname(gimp_par.__file__)))' 2>/dev/null || true)
 if [ "$installed_at" != "$root" ]; then

@@ -108,3 +108,39 @@ def factor_nonzeros(A, ordering: str) -> int:
     nonzeros = int(ksp.getPC().getFactorMatrix().getInfo()["nz_used"])
     ksp.destroy()
     return nonzeros
+
+
+# GAMG's set-up sums the off-process parts of its coarse operators in the order the
+# messages arrive, so on a process grid split both ways (2 x 2 and up) two runs of one
+# case differ at round-off from the first step (2e-13 m), and the difference grows with
+# the flow's sensitivity: 3e-10 m in particle position after 52 steps of the coarse dam
+# break (tests/test_band.py). CG + Jacobi or block Jacobi and the direct solve are bit for
+# bit on 4 ranks; so is GAMG on a single row or column of ranks (docs/performance.md).
+GAMG_ROUNDOFF_BOUND = {"x": 1e-8, "y": 1e-8, "u": 1e-6, "v": 1e-6}  # m, m/s
+
+
+def bit_reproducible(solver: str, proc_sizes: tuple[int, int]) -> bool:
+    """Whether two runs of one case with this pressure solver on this process grid
+    (px, py) are bit for bit the same."""
+    return solver != "gamg" or min(proc_sizes) == 1
+
+
+def assert_same_particles(a: dict, b: dict, exact: bool, comm: MPI.Comm) -> None:
+    """Particle fields equal bit for bit (`exact`), else within GAMG_ROUNDOFF_BOUND, and
+    the pressure within 1e-6 of its largest value."""
+    # every rank asserts on the all-reduced figure, so a difference on one rank cannot
+    # leave the others waiting in the next collective
+    if exact:
+        for key in ("x", "y", "u", "v", "p"):
+            same = comm.allreduce(int(np.array_equal(a[key], b[key])), op=MPI.MIN)
+            if not same:
+                d = float(np.max(np.abs(a[key] - b[key]))) if a[key].size else 0.0
+                d = comm.allreduce(d, op=MPI.MAX)
+            assert same, f"{key}: not bit for bit (max difference {d:.3e})"
+        return
+    for key, bound in GAMG_ROUNDOFF_BOUND.items():
+        d = float(np.max(np.abs(a[key] - b[key]))) if a[key].size else 0.0
+        assert comm.allreduce(d, op=MPI.MAX) <= bound, key
+    scale = comm.allreduce(float(np.max(np.abs(a["p"]))) if a["p"].size else 0.0, op=MPI.MAX)
+    d = float(np.max(np.abs(a["p"] - b["p"]))) if a["p"].size else 0.0
+    assert comm.allreduce(d, op=MPI.MAX) <= 1e-6 * scale, "p"

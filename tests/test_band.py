@@ -10,7 +10,14 @@ import math
 
 import numpy as np
 import pytest
-from helpers import ROOT, advance, gather_cells, light_phase
+from helpers import (
+    ROOT,
+    advance,
+    assert_same_particles,
+    bit_reproducible,
+    gather_cells,
+    light_phase,
+)
 from mpi4py import MPI
 
 from gimp_par.case import load_case, parse_case
@@ -170,7 +177,8 @@ def test_faces_beyond_the_active_box_need_no_pass(comm: MPI.Comm, solver: str) -
     active box (all between held cells, left at rest by the build's pass). Over the
     coarse dam break to 0.2 s (CFL step, so v* there would change with dt), that run is
     bit for bit the run that passes over every face at every step, and the box is
-    smaller than the rank's nodes on most steps."""
+    smaller than the rank's nodes on most steps. (GAMG on a process grid split both ways is
+    not bit for bit with itself: there, within helpers.GAMG_ROUNDOFF_BOUND.)"""
     case = load_case(ROOT / "cases/dam_break_cfl.toml",
                      [*COARSE_BAND, f"pressure.solver={solver}"])
     sims = [Simulation(case, comm), Simulation(case, comm)]
@@ -184,10 +192,11 @@ def test_faces_beyond_the_active_box_need_no_pass(comm: MPI.Comm, solver: str) -
         box = sims[0].solver._active_nodes(g.owned_nodes)
         skipped += box.shape[0] * box.shape[1] < g.owned_nodes.shape[0] * g.owned_nodes.shape[1]
     fast, full = (s.parts.as_dict() for s in sims)
-    for key in ("x", "y", "u", "v", "p"):
-        assert np.array_equal(fast[key], full[key]), key
-    states = [s.grid.state_owned() for s in sims]
-    assert np.array_equal(states[0], states[1])
+    exact = bit_reproducible(solver, sims[0].grid.proc_sizes)
+    assert_same_particles(fast, full, exact, comm)
+    if exact:
+        states = [s.grid.state_owned() for s in sims]
+        assert comm.allreduce(int(np.array_equal(states[0], states[1])), op=MPI.MIN)
     skipped = comm.allreduce(skipped)
     print(f"{solver}: {steps} steps; active box smaller than the nodes on {skipped} "
           f"(rank-steps)")
