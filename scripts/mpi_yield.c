@@ -34,14 +34,15 @@ static void nap(int *k, double *t0) {
     nanosleep(&ts, NULL);
 }
 
+/* Repeat the nonblocking test `test` (an MPI call that sets `done`-style outputs) until
+   `done` holds or it fails, napping in between; returns from the enclosing function. */
+#define POLL(test, done) do { int k_ = 0; double t0_ = 0.0; for (;;) { \
+    int rc_ = (test); if (rc_ != MPI_SUCCESS || (done)) return rc_; nap(&k_, &t0_); } \
+    } while (0)
+
 static int wait_one(MPI_Request *r, MPI_Status *st) {
-    int flag = 0, k = 0;
-    double t0 = 0.0;
-    for (;;) {
-        int rc = PMPI_Test(r, &flag, st);
-        if (rc != MPI_SUCCESS || flag) return rc;
-        nap(&k, &t0);
-    }
+    int flag = 0;
+    POLL(PMPI_Test(r, &flag, st), flag);
 }
 
 #define WAIT_FOR(start) do { MPI_Request q_; int rc_ = (start); \
@@ -52,53 +53,28 @@ static int wait_one(MPI_Request *r, MPI_Status *st) {
 int MPI_Wait(MPI_Request *r, MPI_Status *st) { return wait_one(r, st); }
 
 int MPI_Waitall(int n, MPI_Request r[], MPI_Status st[]) {
-    int flag = 0, k = 0;
-    double t0 = 0.0;
-    for (;;) {
-        int rc = PMPI_Testall(n, r, &flag, st);
-        if (rc != MPI_SUCCESS || flag) return rc;
-        nap(&k, &t0);
-    }
+    int flag = 0;
+    POLL(PMPI_Testall(n, r, &flag, st), flag);
 }
 
 int MPI_Waitany(int n, MPI_Request r[], int *idx, MPI_Status *st) {
-    int flag = 0, k = 0;
-    double t0 = 0.0;
-    for (;;) {
-        int rc = PMPI_Testany(n, r, idx, &flag, st);
-        if (rc != MPI_SUCCESS || flag) return rc;
-        nap(&k, &t0);
-    }
+    int flag = 0;
+    POLL(PMPI_Testany(n, r, idx, &flag, st), flag);
 }
 
+/* *out is MPI_UNDEFINED (nonzero) when no request is active */
 int MPI_Waitsome(int n, MPI_Request r[], int *out, int idx[], MPI_Status st[]) {
-    int k = 0;
-    double t0 = 0.0;
-    for (;;) {
-        int rc = PMPI_Testsome(n, r, out, idx, st);
-        if (rc != MPI_SUCCESS || *out != 0) return rc;
-        nap(&k, &t0);
-    }
+    POLL(PMPI_Testsome(n, r, out, idx, st), *out != 0);
 }
 
 int MPI_Probe(int src, int tag, MPI_Comm c, MPI_Status *st) {
-    int flag = 0, k = 0;
-    double t0 = 0.0;
-    for (;;) {
-        int rc = PMPI_Iprobe(src, tag, c, &flag, st);
-        if (rc != MPI_SUCCESS || flag) return rc;
-        nap(&k, &t0);
-    }
+    int flag = 0;
+    POLL(PMPI_Iprobe(src, tag, c, &flag, st), flag);
 }
 
 int MPI_Mprobe(int src, int tag, MPI_Comm c, MPI_Message *m, MPI_Status *st) {
-    int flag = 0, k = 0;
-    double t0 = 0.0;
-    for (;;) {
-        int rc = PMPI_Improbe(src, tag, c, &flag, m, st);
-        if (rc != MPI_SUCCESS || flag) return rc;
-        nap(&k, &t0);
-    }
+    int flag = 0;
+    POLL(PMPI_Improbe(src, tag, c, &flag, m, st), flag);
 }
 
 int MPI_Barrier(MPI_Comm c) { WAIT_FOR(PMPI_Ibarrier(c, &q_)); }
