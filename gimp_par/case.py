@@ -571,8 +571,8 @@ PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
 # buys nothing here, and at a density contrast of 1e8 its residual can exceed the
 # divergence tolerance (1e5 |b|) on a third of the steps (tests/test_extremes.py). Its
 # set-up grows like n^1.5, so it pays only below about 10^4 unknowns (the band of the
-# paper's case: 1.7 against 2.7 ms per step on 2 ranks; the whole 160 x 160 tank: 27
-# against 15 ms; docs/performance.md)
+# paper's case: 1.7 against 2.7 ms per step on 2 ranks; the whole 160 x 160 tank: 16.8
+# against 10.5 ms; docs/performance.md)
 PETSC_DIRECT = (("ksp_type", "richardson"), ("ksp_max_it", "2"),
                 ("ksp_norm_type", "unpreconditioned"), ("ksp_rtol", "1e-8"),
                 ("ksp_initial_guess_nonzero", "false"),
