@@ -231,6 +231,19 @@ def main(argv: list[str] | None = None) -> int:
     from gimp_par.output import TIMING_FILE, RunOutput, prepare_run_dir
     from gimp_par.simulation import Simulation, log, run_dir_default
 
+    if case.pressure.solver == "direct" and case.method.pressure_band == 0:
+        # the whole tank in one replicated block: refused before anything is allocated
+        from gimp_par.memory import rank_memory_bytes
+        from gimp_par.pressure import direct_solve_too_big
+
+        try:
+            why = direct_solve_too_big(case.nx_cells * case.ny_cells,
+                                       rank_memory_bytes(comm),
+                                       advice='use "gamg", or a pressure band')
+            if why is not None:
+                raise CaseError("pressure.solver", "direct", why)
+        except CaseError as e:
+            return fail(str(e), EXIT_BAD_INPUT)
     if restart_meta is None:
         out_dir = args.out if args.out is not None else run_dir_default(case)
         try:

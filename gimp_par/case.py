@@ -829,7 +829,9 @@ SCHEMA: tuple[Table, ...] = (
             "about 10^4 "
             "unknowns (a small tank, or the pressure band of the paper's case), slower "
             "above (its set-up grows like n^1.5; docs/performance.md); needs an open side "
-            "or an outflow. `petsc_options` override either.",
+            "or an outflow, and stops (exit 2 before the run without a band, at a band "
+            "build with one) where its replicated factor would need more than half of the "
+            "memory each rank has (gimp_par/memory.py). `petsc_options` override either.",
             check=one_of(*PRESSURE_SOLVERS)),
     )),
     Table("pressure.petsc_options",

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
+from gimp_par import balance
 from gimp_par.errors import CaseError
 from gimp_par.grid import N_STATE_FIELDS
 from gimp_par.output import _on_root, _open_h5_for_writing, _write_slab
@@ -201,7 +202,8 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
     """Collective: put the checkpoint's state into a freshly built `sim` (same case).
 
     Same rank count: each rank reads its own particles in their stored order. Another
-    rank count: each rank keeps the particles whose cell it owns, in stored order.
+    rank count: each rank reads an equal share of the stored particles and sends each to
+    the owner of its cell; every rank then holds its particles in stored order.
     Returns the output state (time-series rows, next snapshot index).
     """
     comm = sim.comm
@@ -222,13 +224,12 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
         if same_ranks:
             lo = int(counts[: comm.rank].sum())
             sel = slice(lo, lo + int(counts[comm.rank]))
-            fields = {k: pg[k][sel] for k in FLOAT_FIELDS + INT_FIELDS}
         else:
-            fields = {k: pg[k][()] for k in FLOAT_FIELDS + INT_FIELDS}
-            ci = np.clip(np.floor(fields["x"] / g.h).astype(np.int64), 0, g.nxc - 1)
-            cj = np.clip(np.floor(fields["y"] / g.h).astype(np.int64), 0, g.nyc - 1)
-            mine = g.owner_of_cells(ci, cj) == comm.rank
-            fields = {k: v[mine] for k, v in fields.items()}
+            # an equal share of the stored particles per rank (memory and reads bounded by
+            # N / ranks, not N), sent to their owners below
+            total = int(counts.sum())
+            sel = slice(total * comm.rank // comm.size, total * (comm.rank + 1) // comm.size)
+        fields = {k: pg[k][sel] for k in FLOAT_FIELDS + INT_FIELDS}
         (i0, i1), (j0, j1) = sim.solver.cda.getRanges()
         block = f["pressure"][j0:j1, i0:i1]
         on = g.owned_nodes
@@ -242,6 +243,12 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
         floats[:, c] = fields[k]
     for c, k in enumerate(INT_FIELDS):
         ints[:, c] = fields[k]
+    if not same_ranks:
+        # to the owner of each particle's cell; the received rows keep the stored order
+        # (by source rank, then row: balance.move_rows)
+        ci = np.clip(np.floor(floats[:, 0] / g.h).astype(np.int64), 0, g.nxc - 1)
+        cj = np.clip(np.floor(floats[:, 1] / g.h).astype(np.int64), 0, g.nyc - 1)
+        floats, ints = balance.move_rows(comm, g.owner_of_cells(ci, cj), floats, ints)
     p.n = 0
     p.append(floats, ints)
     sim.solver.x.setArray(np.ascontiguousarray(block, dtype=np.float64).ravel())

@@ -30,22 +30,46 @@ def connected_extent(values: np.ndarray, gap: float) -> float:
     return float(s[breaks[0]] if breaks.size else s[-1])
 
 
+def reach_from(sorted_values: np.ndarray, start: float, gap: float) -> float:
+    """The largest value reached from `start` through `sorted_values` (ascending) with
+    steps < gap (m); `start` itself if none lies within gap above it."""
+    above = sorted_values[np.searchsorted(sorted_values, start, side="right"):]
+    if not above.size:
+        return start
+    steps = np.diff(above, prepend=start)
+    breaks = np.flatnonzero(steps >= gap)
+    last = breaks[0] - 1 if breaks.size else above.size - 1
+    return float(above[last]) if last >= 0 else start
+
+
+def distributed_extent(comm: MPI.Comm, values: np.ndarray, gap: float) -> float | None:
+    """connected_extent of the union of every rank's `values` (m), on every rank, without
+    gathering them: from the global minimum, each rank extends the reach through its own
+    values and an all-reduce keeps the farthest, until no rank extends it. A local chain
+    of steps < gap is a global one, and at the fixed point no rank has a value within
+    gap above the reach, so this is exactly the serial walk over the union. One
+    all-reduce per crossing of the chain from one rank to the next. None if no rank has
+    a value. Collective."""
+    s = np.sort(values)
+    reach = comm.allreduce(float(s[0]) if s.size else np.inf, op=MPI.MIN)
+    if not np.isfinite(reach):
+        return None
+    while True:
+        new = comm.allreduce(reach_from(s, reach, gap), op=MPI.MAX)
+        if new == reach:
+            return reach
+        reach = new
+
+
 def front_and_height(
     comm: MPI.Comm, x: np.ndarray, y: np.ndarray, h: float, half_width: float
 ) -> tuple[float, float]:
-    """Surge-front position and residual height at the left wall (m), on every rank."""
-    band_x = x[y < 2.0 * h]
-    col_y = y[x < h]
-    all_x = comm.gather(band_x, root=0)
-    all_y = comm.gather(col_y, root=0)
-    out = np.zeros(2)
-    if comm.Get_rank() == 0:
-        bx = np.concatenate(all_x)
-        cy = np.concatenate(all_y)
-        out[0] = connected_extent(bx, 3.0 * h) + half_width if bx.size else 0.0
-        out[1] = connected_extent(cy, 3.0 * h) + half_width if cy.size else 0.0
-    comm.Bcast(out, root=0)
-    return float(out[0]), float(out[1])
+    """Surge-front position and residual height at the left wall (m), on every rank;
+    nothing is gathered (distributed_extent)."""
+    front = distributed_extent(comm, x[y < 2.0 * h], 3.0 * h)
+    height = distributed_extent(comm, y[x < h], 3.0 * h)
+    return (0.0 if front is None else front + half_width,
+            0.0 if height is None else height + half_width)
 
 
 @nb.njit(cache=True)

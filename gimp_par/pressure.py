@@ -31,6 +31,7 @@ factor less), applied once by Richardson with its residual checked.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,7 @@ from gimp_par.errors import SimulationError
 from gimp_par.grid import Box, Grid
 from gimp_par.kernels import fill as kfill
 from gimp_par.kernels import poisson
+from gimp_par.memory import MIB, rank_memory_bytes
 
 # the face fields the assembly reads (moved to the solve's split when it differs)
 ASSEMBLY_FIELDS = (poisson.FA_RHO_U, poisson.FA_USTAR, poisson.FA_RHO_V, poisson.FA_VSTAR)
@@ -67,6 +69,40 @@ class SolveStats:
 
 _pushed: set[str] = set()
 _user: set[str] = set()  # option names (without the prefix) the case or command line set
+# The direct solve's memory on every rank (its block is replicated): 12 bytes per
+# nonzero of the Cholesky factor (value and 32-bit column index) and about 200 bytes per
+# unknown (the replicated pattern and values, the gathered right-hand sides, the
+# orderings). Before the first build the factor is estimated as DIRECT_FILL_PER_NLOGN
+# n log2 n nonzeros (nested dissection of a 5-point grid: 1.38, 1.48, 1.55, 1.61 and 1.66
+# at 2,500, 1e4, 4e4, 1.6e5 and 6.4e5 unknowns, kernels/fill.py), at a build it is counted.
+# The solve may take DIRECT_MEMORY_SHARE of what the machine gives a rank.
+DIRECT_BYTES_PER_NONZERO = 12
+DIRECT_BYTES_PER_UNKNOWN = 200
+DIRECT_FILL_PER_NLOGN = 2.0
+DIRECT_MEMORY_SHARE = 0.5
+
+
+def direct_solve_bytes(unknowns: int, factor_nonzeros: int | None = None) -> int:
+    """Bytes the direct solve holds on every rank for a block of `unknowns` rows (the
+    factor's nonzeros estimated if not given)."""
+    if factor_nonzeros is None:
+        factor_nonzeros = int(DIRECT_FILL_PER_NLOGN * unknowns * math.log2(max(unknowns, 2)))
+    return DIRECT_BYTES_PER_NONZERO * factor_nonzeros + DIRECT_BYTES_PER_UNKNOWN * unknowns
+
+
+def direct_solve_too_big(unknowns: int, rank_bytes: int, factor_nonzeros: int | None = None,
+                         advice: str = 'use "gamg"') -> str | None:
+    """Why the direct solve of `unknowns` rows cannot fit in `rank_bytes` per rank, or None."""
+    need = direct_solve_bytes(unknowns, factor_nonzeros)
+    if need <= DIRECT_MEMORY_SHARE * rank_bytes:
+        return None
+    how = "counted" if factor_nonzeros is not None else "estimated"
+    return (f"the direct solve of {unknowns} unknowns needs about {need / MIB:.3g} MiB on "
+            f"every rank (its factor, {how}, is replicated), more than "
+            f"{DIRECT_MEMORY_SHARE:.0%} of the {rank_bytes / MIB:.3g} MiB this machine gives "
+            f"each rank (gimp_par/memory.py); {advice}")
+
+
 # the direct solver's candidate fill-reducing orderings, and the option that names one
 ORDERINGS = ("nd", "qmd")
 ORDERING_OPTION = "pc_factor_mat_ordering_type"
@@ -119,6 +155,8 @@ class PressureSolver:
         # block; under the direct solver the block is replicated: every rank factors all
         # of it itself (as PCREDUNDANT would), from one all-gather of the ranks' values
         self.replicated = solver == "direct"
+        # what each rank may hold, for the direct solve's check at each build (collective)
+        self._rank_bytes = rank_memory_bytes(grid.comm) if self.replicated else 0
         self.blocked = bool(band) or self.replicated
         self.orderings: dict[str, int] = {}  # the direct solver's choices, per ordering
         self._restore_band: np.ndarray | None = None  # a checkpoint's band, for update_band
@@ -560,6 +598,10 @@ class PressureSolver:
             if best is None or nonzeros < best[0]:
                 best = (nonzeros, perm, ordering)
         assert best is not None
+        # the same pattern on every rank: the same verdict, so all stop together
+        why = direct_solve_too_big(n, self._rank_bytes, best[0])
+        if why is not None:
+            raise SimulationError("direct_solve_too_big", why)
         self.orderings[best[2]] = self.orderings.get(best[2], 0) + 1
         return best[1]
 

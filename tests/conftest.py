@@ -12,9 +12,9 @@ import gimp_par  # noqa: F401  (first: sets one BLAS thread per rank before nump
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Tests marked serial_only (they launch mpiexec themselves) are skipped on >1 rank."""
+    """Tests marked serial_only (pyproject.toml) are skipped on >1 rank."""
     if MPI.COMM_WORLD.Get_size() > 1:
-        skip = pytest.mark.skip(reason="serial only: launches its own MPI job")
+        skip = pytest.mark.skip(reason="serial only")
         for item in items:
             if "serial_only" in item.keywords:
                 item.add_marker(skip)

@@ -67,6 +67,27 @@ def test_bad_case_exits_2_on_every_rank_and_writes_nothing(
     assert not out.exists()
 
 
+def test_a_whole_tank_direct_solve_too_big_is_refused_before_anything_is_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The whole tank's replicated direct solve is estimated before any allocation: on a
+    machine that gives each rank 1 MiB (GIMP_PAR_RANK_MEMORY_MIB) the 40 x 40 tank is
+    refused with one line naming the key, exit 2, no run directory; with 16 MiB it runs."""
+    out = tmp_path / "run"
+    args = ["cases/dam_break_cfl.toml", "--out", str(out), "--set", "pressure.solver=direct",
+            "--set", "grid.cell_size=0.0146", "--set", "particles.spacing=0.0146",
+            "--set", "time.end=0.01", "--quiet"]
+    monkeypatch.setenv("GIMP_PAR_RANK_MEMORY_MIB", "1")
+    res = run(args)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stderr
+    assert "pressure.solver = 'direct'" in lines[0] and "1600 unknowns" in lines[0]
+    assert not out.exists()
+    monkeypatch.setenv("GIMP_PAR_RANK_MEMORY_MIB", "16")
+    assert run(args).returncode == 0
+
+
 def test_unknown_option_and_missing_file(tmp_path: Path) -> None:
     res = run(["cases/dam_break_cfl.toml", "--out", str(tmp_path / "r"), "--bogus"])
     assert res.returncode == 2

@@ -12,9 +12,10 @@ from helpers import ROOT, advance, factor_nonzeros, gather_cells, light_phase
 from mpi4py import MPI
 
 from gimp_par.case import PRESSURE_SOLVERS, load_case
-from gimp_par.errors import CaseError
+from gimp_par.errors import CaseError, SimulationError
 from gimp_par.grid import N_STATE_FIELDS
-from gimp_par.pressure import PressureSolver, push_options
+from gimp_par.memory import MEMORY_ENV
+from gimp_par.pressure import PressureSolver, direct_solve_bytes, push_options
 from gimp_par.simulation import Simulation
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s
@@ -102,6 +103,9 @@ def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) ->
     fills = {ordering: factor_nonzeros(own, ordering) for ordering in ORDERINGS}
     print(f"factor nonzeros {fills}, kept {kept}; choices {solver.orderings}")
     assert kept == min(fills.values())
+    # the estimate that refuses a whole-tank direct solve before allocating bounds the count
+    n = solver.A.getSize()[0]
+    assert direct_solve_bytes(n) >= direct_solve_bytes(n, kept)
     own.destroy()
     position.destroy()
     sim.destroy()
@@ -113,3 +117,23 @@ def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) ->
     assert set(sim.solver.orderings) == {"from the options"}
     sim.destroy()
     push_options(case.pressure.petsc_options, case.pressure.solver)
+
+
+def test_a_direct_solve_too_big_for_the_machine_stops_at_the_build(
+    comm: MPI.Comm, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A band block whose counted factor needs more than half of what each rank may hold
+    (here a machine of 0.1 MiB per rank) stops the run on every rank at the build, with
+    the reason and the figures; with 0.5 MiB it runs (the block: 299 unknowns, about
+    0.09 MiB)."""
+    over = [*COARSE, "pressure.solver=direct", "method.pressure_band=3"]
+    monkeypatch.setenv(MEMORY_ENV, "0.1")
+    sim = Simulation(load_case(ROOT / "cases/dam_break_cfl.toml", over), comm)
+    with pytest.raises(SimulationError, match="direct_solve_too_big: the direct solve of "
+                       r"\d+ unknowns needs about .* MiB on every rank .*counted"):
+        advance(sim, 1)
+    sim.destroy()
+    monkeypatch.setenv(MEMORY_ENV, "0.5")
+    sim = Simulation(load_case(ROOT / "cases/dam_break_cfl.toml", over), comm)
+    advance(sim, 1)
+    sim.destroy()

@@ -39,6 +39,9 @@ pytestmark = pytest.mark.serial_only
 
 
 def command(args: list[str], nranks: int) -> list[str]:
+    if nranks > 2:  # more ranks than the CI machine's cores: waiting ranks must yield
+        return ["bash", str(ROOT / "scripts/mpirun.sh"), "-n", str(nranks), sys.executable,
+                "-m", "gimp_par", *args]
     return [MPIEXEC, "-n", str(nranks), sys.executable, "-m", "gimp_par", *args]
 
 
@@ -144,17 +147,56 @@ def test_restart_a_two_rank_checkpoint_on_one_rank(tmp_path: Path, reference: Pa
     first = sorted((out / "checkpoints").glob("ckpt_*.h5"))[0]
     res = run(["--restart", str(first), "--quiet"], nranks=1)
     assert res.returncode == 0, res.stderr
+    _assert_close_to(reference, out, 2, 1)
+
+
+@pytest.fixture(scope="module")
+def reference4(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The uninterrupted run on 4 ranks (a 2 x 2 process grid), to 0.2 s."""
+    out = tmp_path_factory.mktemp("ref4") / "run"
+    res = run([*CASE, "--set", "time.end=0.2", "--out", str(out)], nranks=4)
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+def _assert_close_to(ref: Path, out: Path, written: int, ranks: int) -> None:
+    """`out` restarted on `ranks` ranks from a checkpoint of `ref` written on `written`
+    ranks ends where `ref` does: same ids, positions within 1e-6 of the tank and the
+    time series' front within 1e-6 (GAMG's answer depends on the split, and its
+    tolerance is 1e-8 on the residual: docs/performance.md)."""
     info = json.loads((out / "run.json").read_text())
-    assert info["restarts"][-1]["checkpoint_ranks"] == 2 and info["restarts"][-1]["ranks"] == 1
-    a, b = final_particles(reference), final_particles(out)
+    assert info["restarts"][-1]["checkpoint_ranks"] == written
+    assert info["restarts"][-1]["ranks"] == ranks
+    a, b = final_particles(ref), final_particles(out)
     assert np.array_equal(a["gid"], b["gid"])
     scale = 0.584  # m, the tank
     for k in ("x", "y"):
         assert np.max(np.abs(a[k] - b[k])) <= 1e-6 * scale, k
-    ra, rb = rows_without_wall_time(reference), rows_without_wall_time(out)
+    ra, rb = rows_without_wall_time(ref), rows_without_wall_time(out)
     assert len(ra) == len(rb)
     for r1, r2 in zip(ra, rb, strict=True):
         assert float(r1["front"]) == pytest.approx(float(r2["front"]), rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.parametrize("ranks", [1, 2, 8])
+def test_restart_a_four_rank_checkpoint_on_other_rank_counts(
+    tmp_path: Path, reference4: Path, ranks: int
+) -> None:
+    out = tmp_path / "run"
+    shutil.copytree(reference4, out)
+    first = sorted((out / "checkpoints").glob("ckpt_*.h5"))[0]
+    res = run(["--restart", str(first), "--quiet"], nranks=ranks)
+    assert res.returncode == 0, res.stderr
+    _assert_close_to(reference4, out, 4, ranks)
+
+
+def test_restart_a_two_rank_checkpoint_on_four_ranks(tmp_path: Path, reference: Path) -> None:
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    last = sorted((out / "checkpoints").glob("ckpt_*.h5"))[-1]  # the shortest rest of the run
+    res = run(["--restart", str(last), "--quiet"], nranks=4)
+    assert res.returncode == 0, res.stderr
+    _assert_close_to(reference, out, 2, 4)
 
 
 def test_restart_refuses_another_case_and_a_missing_checkpoint(tmp_path: Path,

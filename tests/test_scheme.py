@@ -119,7 +119,10 @@ STILL_TANK = ["grid.cell_size=0.01", "time.end=1.0", "output.timeseries_interval
               "probes.bottom_centre=[0.1, 0.005]"]
 
 
-@pytest.mark.parametrize("per_cell", [1, 2, 3, 4])
+# 3 x 3 and 4 x 4 run on one rank only: they test the kernels at those densities; the
+# decomposition of still water is tested across 1-8 ranks in test_ranks.py
+@pytest.mark.parametrize("per_cell", [1, 2, pytest.param(3, marks=pytest.mark.serial_only),
+                                      pytest.param(4, marks=pytest.mark.serial_only)])
 def test_still_water_at_any_particles_per_cell(comm: MPI.Comm, per_cell: int) -> None:
     """The hydrostatic tank (h = 1 cm: 20 x 30 cells, 0.2 m deep) with 1 x 1 to 4 x 4
     particles per cell, 1 s, the default pressure fit radius (2 cells): the bottom pressure
@@ -135,6 +138,7 @@ def test_still_water_at_any_particles_per_cell(comm: MPI.Comm, per_cell: int) ->
     assert late <= STILL_BOUND, late
 
 
+@pytest.mark.serial_only  # as the 4 x 4 case above
 def test_still_water_needs_the_fit_radius_in_cells(comm: MPI.Comm) -> None:
     """The same tank at 4 x 4 per cell with a fit radius of 1 cell leaves the lattice
     (measured 0.35 m/s; the paper's reading, 0.675 cells, stops with energy growth at

@@ -13,6 +13,7 @@ import pytest
 from helpers import ROOT, Rows, run_case
 from mpi4py import MPI
 
+from gimp_par import diagnostics as diag
 from gimp_par.case import load_case
 from gimp_par.diagnostics import connected_extent
 from gimp_par.grid import N_STATE_FIELDS
@@ -114,6 +115,31 @@ def test_connected_extent_ignores_spray() -> None:
     bulk = np.arange(0.005, 0.3, 0.01)
     spray = np.array([0.5, 0.52])
     assert connected_extent(np.concatenate([spray, bulk]), 3 * h) == pytest.approx(bulk[-1])
+
+
+@pytest.mark.parametrize("spread", ["interleaved", "blocks", "one rank empty"])
+def test_front_walk_without_gathering_matches_the_serial_walk(comm: MPI.Comm,
+                                                              spread: str) -> None:
+    """The distributed walk of the front and height gives exactly the serial walk over
+    all ranks' values, however the values are split (every rank draws the same set)."""
+    h = 0.01
+    rng = np.random.default_rng(7)
+    # steps of up to 3.1 h: the chain breaks at the first step >= 3 h, inside the set
+    values = np.cumsum(rng.uniform(0.0, 3.1 * h, 400))
+    rng.shuffle(values)
+    size, rank = comm.Get_size(), comm.Get_rank()
+    if spread == "interleaved":
+        mine = values[rank::size]  # the chain crosses between ranks at nearly every step
+    elif spread == "blocks":
+        edges = np.quantile(values, np.linspace(0, 1, size + 1))
+        mine = values[(values >= edges[rank]) & ((values < edges[rank + 1])
+                                                  | (rank == size - 1))]
+    else:
+        mine = values if rank == size - 1 else values[:0]
+    expect = connected_extent(values, 3 * h)
+    assert values.min() + 3 * h < expect < values.max()
+    assert diag.distributed_extent(comm, mine, 3 * h) == expect
+    assert diag.distributed_extent(comm, values[:0], 3 * h) is None
 
 
 SHEAR_CASE = """
