@@ -15,10 +15,10 @@ the particle positions and the present split, so a run (and its restart) is
 deterministic.
 
 This module owns the communication of re-partitioning (at start and every ALIGN_STEPS
-steps: two small all-reduces; all-to-all moves of the grid arrays and the particles
-when the split changes) and the per-step moves between the grid's and the solve's
-splits (`BoxMove`). The cutting itself (`balanced_ranges`) is a plain function on
-arrays.
+steps: two all-reduces, of nx + ny and of (candidate splits x ranks) numbers; all-to-all
+moves of the grid arrays and the particles when the split changes) and the per-step
+moves between the grid's and the solve's splits (`BoxMove`). The cutting itself
+(`balanced_ranges`) is a plain function on arrays.
 """
 
 from __future__ import annotations
@@ -75,7 +75,8 @@ def split_cost(cells: np.ndarray, particles: np.ndarray, particle_cost: float) -
 
 def active_cells(occupied: np.ndarray, band: int) -> np.ndarray:
     """The cells (bool, (ny, nx)) within `band` cells (Chebyshev) of an `occupied` one:
-    the pressure band's cells, those the cell phases work on."""
+    the pressure band's cells, those the cell phases work on (on one array: the run
+    counts them distributed, PressureBand.active_cells_near)."""
     mask = np.ascontiguousarray(occupied, dtype=np.uint8)
     out = np.empty_like(mask)
     dilate(mask, band, np.empty_like(mask), out)
@@ -112,37 +113,35 @@ def choose_ownership(
     min_width: int,
     particle_cost: float,
     current: tuple[list[int], list[int]],
-    band: int = 0,
+    active: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[tuple[list[int], list[int]], float, float]:
     """The split of the least predicted cost (`split_cost`) among cuts of the column
     and row weights `1 + lam * particles` for the blends LAMBDAS, on each process grid
     of `proc_sizes` (one `(px, py)` or a list, e.g. from `process_grids`), and the
     present split. Returns (split, its cost, the present split's cost); the present
-    split is kept unless another is HYSTERESIS cheaper. Collective (two small
-    all-reduces, a third of the cells' particle counts with a band); deterministic
-    given the particle positions and the present split.
+    split is kept unless another is HYSTERESIS cheaper. Collective (two all-reduces, of
+    2 (nx + ny) and of 2 x candidate splits x ranks numbers: nothing of the grid's area);
+    deterministic given the particle positions and the present split.
 
-    band: `method.pressure_band` d; with d > 0 only the cells within d cells of a
-    particle count as cells (`active_cells`): the others are held and their faces
-    skipped, so they cost the cell phases nothing."""
+    active: with a pressure band, the (column, row) indices of the cells this rank counts
+    as cells (each cell of the tank counted by one rank; PressureBand.active_cells_near):
+    the others are held and their faces skipped, so they cost the cell phases nothing.
+    None: every cell counts."""
     grids = [proc_sizes] if isinstance(proc_sizes, tuple) else list(proc_sizes)
     size = grids[0][0] * grids[0][1]
     ci = np.clip(np.floor(x / h).astype(np.int64), 0, nxc - 1)
     cj = np.clip(np.floor(y / h).astype(np.int64), 0, nyc - 1)
-    hist = np.concatenate([np.bincount(ci, minlength=nxc), np.bincount(cj, minlength=nyc)])
-    hist = hist.astype(np.float64)
+    hist = [np.bincount(ci, minlength=nxc), np.bincount(cj, minlength=nyc)]
+    if active is not None:
+        ai, aj = (np.asarray(a, np.int64) for a in active)
+        hist += [np.bincount(ai, minlength=nxc), np.bincount(aj, minlength=nyc)]
+    hist = np.concatenate(hist).astype(np.float64)
     comm.Allreduce(MPI.IN_PLACE, hist, op=MPI.SUM)
-    col_p, row_p = hist[:nxc], hist[nxc:]
-    if band > 0:
-        occupied = np.bincount(cj * nxc + ci, minlength=nxc * nyc).astype(np.float64)
-        occupied = occupied.reshape(nyc, nxc)
-        comm.Allreduce(MPI.IN_PLACE, occupied, op=MPI.SUM)
-        active = active_cells(occupied > 0, band).astype(np.float64)
+    col_p, row_p = hist[:nxc], hist[nxc:nxc + nyc]
+    if active is not None:
+        col_c, row_c = hist[nxc + nyc:2 * nxc + nyc], hist[2 * nxc + nyc:]
     else:
-        active = np.ones((nyc, nxc))
-    cum_active = np.zeros((nyc + 1, nxc + 1))  # summed-area table of the active cells
-    cum_active[1:, 1:] = active.cumsum(axis=0).cumsum(axis=1)
-    col_c, row_c = active.sum(axis=0), active.sum(axis=1)
+        col_c, row_c = np.full(nxc, float(nyc)), np.full(nyc, float(nxc))
     splits = [(list(current[0]), list(current[1]))]
     for px, py in grids:
         for lam in LAMBDAS:
@@ -150,20 +149,26 @@ def choose_ownership(
                     balanced_ranges(row_c + lam * row_p, py, min_width))
             if cand not in splits:
                 splits.append(cand)
-    # particles per rank box of every candidate split
-    counts = np.zeros((len(splits), size))
-    for k, (lx, ly) in enumerate(splits):
-        ri = np.searchsorted(np.cumsum(lx), ci, side="right")
-        rj = np.searchsorted(np.cumsum(ly), cj, side="right")
-        counts[k] = np.bincount(ri + len(lx) * rj, minlength=size)
+
+    def per_rank(split: tuple[list[int], list[int]], i: np.ndarray, j: np.ndarray
+                 ) -> np.ndarray:
+        lx, ly = split
+        ri = np.searchsorted(np.cumsum(lx), i, side="right")
+        rj = np.searchsorted(np.cumsum(ly), j, side="right")
+        return np.bincount(ri + len(lx) * rj, minlength=size)  # rank = ri + px rj
+
+    # particles (and, with a band, active cells) per rank box of every candidate split
+    counts = np.zeros((2 if active is not None else 1, len(splits), size))
+    for k, split in enumerate(splits):
+        counts[0, k] = per_rank(split, ci, cj)
+        if active is not None:
+            counts[1, k] = per_rank(split, ai, aj)
     comm.Allreduce(MPI.IN_PLACE, counts, op=MPI.SUM)
     costs = []
     for k, (lx, ly) in enumerate(splits):
-        xe = np.concatenate([[0], np.cumsum(lx)])
-        ye = np.concatenate([[0], np.cumsum(ly)])
-        box = cum_active[np.ix_(ye, xe)]
-        cells = (box[1:, 1:] - box[:-1, 1:] - box[1:, :-1] + box[:-1, :-1]).ravel()
-        costs.append(split_cost(cells, counts[k], particle_cost))  # rank = ri + px rj
+        cells = (counts[1, k] if active is not None
+                 else np.outer(np.asarray(ly, float), np.asarray(lx, float)).ravel())
+        costs.append(split_cost(cells, counts[0, k], particle_cost))
     best = int(np.argmin(costs))
     if costs[best] > (1.0 - HYSTERESIS) * costs[0]:
         best = 0

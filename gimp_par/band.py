@@ -143,6 +143,26 @@ class PressureBand:
         else:
             self.active_box = Box(0, 0, 0, 0)
 
+    def active_cells_near(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (column, row) indices of this rank's owned cells within the band's width of
+        a cell that holds one of the particles at (x, y) (m) of any rank: the cells a band
+        built from those particles would solve. Each rank's particles must lie in its owned
+        cells (after migration). One ghost fill; the band itself is left as it is
+        (collective)."""
+        g, oc, gb = self.grid, self.grid.owned_cells, self.ghost
+        ci = np.clip(np.floor(x / g.h).astype(np.int64), 0, g.nxc - 1)
+        cj = np.clip(np.floor(y / g.h).astype(np.int64), 0, g.nyc - 1)
+        mine = (ci >= oc.i0) & (ci < oc.i1) & (cj >= oc.j0) & (cj < oc.j1)
+        occupied = np.zeros(oc.shape, np.uint8)
+        occupied[cj[mine] - oc.j0, ci[mine] - oc.i0] = 1
+        self._global.getArray()[:] = occupied.ravel()
+        self.da.globalToLocal(self._global, self._local, addv=PETSc.InsertMode.INSERT_VALUES)
+        flags = (self._local.getArray(readonly=True).reshape(gb.shape) > 0.5).astype(np.uint8)
+        near = np.empty_like(flags)
+        kband.dilate(flags, self.width, np.empty_like(flags), near)
+        jj, ii = np.nonzero(near[oc.j0 - gb.j0:oc.j1 - gb.j0, oc.i0 - gb.i0:oc.i1 - gb.i0])
+        return ii + oc.i0, jj + oc.j0
+
     def held(self, box: Box) -> np.ndarray:
         """1 where a cell of `box` (inside the tank, within d + 1 cells of the owned ones)
         is held at the light phase's pressure, 0 where it is solved (a new uint8 array)."""

@@ -199,9 +199,11 @@ class Simulation:
         grids = [g.proc_sizes] + [pq for pq in balance.process_grids(
             self.comm.Get_size(), g.nxc, g.nyc, self._petsc_procs, min_width)
             if pq != g.proc_sizes]
+        band = self.solver.band
         split, _, _ = balance.choose_ownership(
             self.comm, p.x, p.y, g.h, g.nxc, g.nyc, grids, min_width,
-            self.case.parallel.particle_cost, g.ownership, self.case.method.pressure_band)
+            self.case.parallel.particle_cost, g.ownership,
+            band.active_cells_near(p.x, p.y) if band is not None else None)
         return self.relayout(split)
 
     def relayout(self, ownership: tuple[list[int], list[int]]) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import ROOT
+from helpers import ROOT, advance
 from mpi4py import MPI
 
 from gimp_par import balance
@@ -63,8 +63,11 @@ def test_a_band_counts_only_the_cells_near_particles() -> None:
     plain, _, _ = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny, (2, 1), 4,
                                            0.1, even)
     assert plain == even
+    occupied = np.zeros((ny, nx), bool)
+    occupied[np.floor(y).astype(int), np.floor(x).astype(int)] = True
+    aj, ai = np.nonzero(balance.active_cells(occupied, 4))
     banded, cost, cost0 = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny,
-                                                   (2, 1), 4, 0.1, even, band=4)
+                                                   (2, 1), 4, 0.1, even, (ai, aj))
     assert 4 <= banded[0][0] <= 8 and cost < 0.7 * cost0
     # the present split's cost: all 14 x 24 band cells on rank 0, with its 4000 particles
     assert cost0 == pytest.approx(14 * 24 + 0.1 * 4000)
@@ -95,6 +98,27 @@ def test_a_layer_on_the_floor_is_split_by_columns() -> None:
     best, cost, cost0 = balance.choose_ownership(MPI.COMM_SELF, x, y, 1.0, nx, ny, grids,
                                                  4, 1.0, rows)
     assert best == ([20, 20], [40]) and cost < 0.8 * cost0
+
+
+def test_the_band_counts_its_cells_without_the_whole_grid(comm: MPI.Comm) -> None:
+    """The active cells each rank counts for the balance (PressureBand.active_cells_near:
+    its owned cells within d of a particle of any rank, one ghost fill) are exactly the
+    serial dilation of the whole tank's occupancy, split among the ranks without overlap."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_DAM, "method.pressure_band=3"])
+    sim = Simulation(case, comm)
+    advance(sim, 20)
+    g, p = sim.grid, sim.parts
+    ai, aj = sim.solver.band.active_cells_near(p.x, p.y)
+    cells = np.concatenate(comm.allgather(aj * g.nxc + ai))
+    xs, ys = np.concatenate(comm.allgather(p.x)), np.concatenate(comm.allgather(p.y))
+    occupied = np.zeros((g.nyc, g.nxc), bool)
+    occupied[np.clip(np.floor(ys / g.h).astype(int), 0, g.nyc - 1),
+             np.clip(np.floor(xs / g.h).astype(int), 0, g.nxc - 1)] = True
+    expect = np.flatnonzero(balance.active_cells(occupied, 3))
+    sim.destroy()
+    assert cells.size == np.unique(cells).size  # no cell counted twice
+    assert np.array_equal(np.sort(cells), expect)
 
 
 def _global_state(sim: Simulation) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
