@@ -287,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         log(comm, f"  restart from {ckpt} (t = {sim.loop.t:.6g} s, step {sim.loop.step}, "
                   f"written on {restart_meta['n_ranks']} rank(s))")
     log(comm, f"  models: {', '.join(on)}")
+    if sim.solver_choice:
+        log(comm, f"  {sim.solver_choice}")
     log(comm, f"  leaves out: {', '.join(off) if off else 'nothing'}")
     if case.preset:
         chosen = ", ".join(f"{k} = {v:g}" for k, v in case.preset_values) or "nothing"

@@ -290,7 +290,7 @@ def run_benchmark(
             "cells": case.nx_cells * case.ny_cells,
             "grid": [case.nx_cells, case.ny_cells],
             "cell_size_m": case.grid.cell_size,
-            "pressure_solver": case.pressure.solver,
+            "pressure_solver": sim.case.pressure.solver,  # "auto" resolved
             "spacing_m": case.particles.spacing,
             "sim_time_end_s": sim.loop.t,
             "dt_last_s": sim.loop.last_dt if done or warm_done else 0.0,

@@ -274,7 +274,7 @@ class PressureSpec:
     the case's PETSc options `(name, value)` on top, without dash and prefix."""
 
     petsc_options: tuple[tuple[str, str], ...]
-    solver: str = "gamg"
+    solver: str = "auto"  # a key of PRESSURE_SOLVERS once the run has chosen
 
 
 @dataclass(frozen=True, slots=True)
@@ -578,6 +578,8 @@ PETSC_DIRECT = (("ksp_type", "richardson"), ("ksp_max_it", "2"),
                 ("ksp_initial_guess_nonzero", "false"),
                 ("pc_type", "cholesky"))
 PRESSURE_SOLVERS = {"gamg": PETSC_DEFAULTS, "direct": PETSC_DIRECT}
+# what `pressure.solver` may say: a solver, or "auto" (the run picks one: pressure.py)
+SOLVER_CHOICES = ("auto", *PRESSURE_SOLVERS)
 PETSC_PREFIX = "pressure_"
 
 
@@ -818,7 +820,12 @@ SCHEMA: tuple[Table, ...] = (
             check=interval(0.0, 1000.0)),
     )),
     Table("pressure", "The pressure solve (KSP with options prefix `pressure_`).", (
-        Key("solver", STR, "gamg", "The KSP's default options: \"gamg\" = CG + GAMG ("
+        Key("solver", STR, "auto", "The KSP's default options: \"auto\" = the run picks "
+            "\"direct\" where it is measured faster (an open tank, at most AUTO_DIRECT_MAX_"
+            "UNKNOWNS = 10^4 unknowns at the start (every cell, or the band's), at most "
+            "AUTO_DIRECT_MAX_RANKS = 4 ranks, a factor that fits, and no preconditioner "
+            "option in `petsc_options`), else \"gamg\", and prints what it picked and why "
+            "(gimp_par/pressure.py, docs/performance.md); \"gamg\" = CG + GAMG ("
             + ", ".join(f"{k}={v}" for k, v in PETSC_DEFAULTS) + "), for any size; "
             "\"direct\" = a sparse Cholesky factorisation of the whole system on every "
             "rank (assembled there from one all-gather of the ranks' rows), applied once, "
@@ -832,7 +839,7 @@ SCHEMA: tuple[Table, ...] = (
             "or an outflow, and stops (exit 2 before the run without a band, at a band "
             "build with one) where its replicated factor would need more than half of the "
             "memory each rank has (gimp_par/memory.py). `petsc_options` override either.",
-            check=one_of(*PRESSURE_SOLVERS)),
+            check=one_of(*SOLVER_CHOICES)),
     )),
     Table("pressure.petsc_options",
           "PETSc options for the pressure KSP, e.g. `ksp_rtol = 1e-10`: names without "

@@ -41,7 +41,7 @@ from petsc4py import PETSc
 from gimp_par import balance
 from gimp_par.band import PressureBand
 from gimp_par.boundary import is_closed
-from gimp_par.case import PETSC_PREFIX, PRESSURE_SOLVERS
+from gimp_par.case import PETSC_PREFIX, PRESSURE_SOLVERS, Case
 from gimp_par.errors import SimulationError
 from gimp_par.grid import Box, Grid
 from gimp_par.kernels import fill as kfill
@@ -101,6 +101,43 @@ def direct_solve_too_big(unknowns: int, rank_bytes: int, factor_nonzeros: int | 
             f"every rank (its factor, {how}, is replicated), more than "
             f"{DIRECT_MEMORY_SHARE:.0%} of the {rank_bytes / MIB:.3g} MiB this machine gives "
             f"each rank (gimp_par/memory.py); {advice}")
+
+
+# pressure.solver = "auto" picks the direct solve up to this many unknowns at the start:
+# the measured crossover on 1-2 ranks (docs/performance.md, "The direct pressure solve":
+# equal at 1,600 unknowns, 20% faster at about 4,000, equal near 14,000, 60% slower at
+# 25,600), and on at most AUTO_DIRECT_MAX_RANKS ranks: its factorisation is the same
+# serial work on every rank, so it gains nothing from more ranks, while GAMG's share
+# shrinks (not measured beyond 2 cores here).
+AUTO_DIRECT_MAX_UNKNOWNS = 10_000
+AUTO_DIRECT_MAX_RANKS = 4
+
+
+def choose_solver(case: Case, grid: Grid, x: np.ndarray, y: np.ndarray) -> tuple[str, str]:
+    """The solver `pressure.solver = "auto"` runs ("direct" or "gamg") and why, from the
+    tank, the unknowns at the start (every cell, or the band's cells near the particles
+    at (x, y), m), the rank count and the memory (the same on every rank). Collective."""
+    comm, size = grid.comm, grid.comm.Get_size()
+    d = case.method.pressure_band
+    if is_closed(grid.bkind, grid.nxc, grid.nyc):
+        return "gamg", "a closed tank: the direct solve needs an open side"
+    if size > AUTO_DIRECT_MAX_RANKS:
+        return "gamg", f"{size} ranks > {AUTO_DIRECT_MAX_RANKS}"
+    if any(k.startswith(("pc_", "mg_")) for k, _ in case.pressure.petsc_options):
+        return "gamg", "petsc_options set the preconditioner"
+    if d:
+        band = PressureBand(grid, d)
+        unknowns = comm.allreduce(int(band.active_cells_near(x, y)[0].size))
+        band.destroy()
+        what = f"{unknowns} unknowns in the band at the start"
+    else:
+        unknowns = grid.nxc * grid.nyc
+        what = f"{unknowns} unknowns"
+    if unknowns > AUTO_DIRECT_MAX_UNKNOWNS:
+        return "gamg", f"{what} > {AUTO_DIRECT_MAX_UNKNOWNS}"
+    if direct_solve_too_big(unknowns, rank_memory_bytes(comm)) is not None:
+        return "gamg", f"{what}: the direct solve's factor would not fit in memory"
+    return "direct", f"{what} <= {AUTO_DIRECT_MAX_UNKNOWNS}, {size} rank(s)"
 
 
 # the direct solver's candidate fill-reducing orderings, and the option that names one

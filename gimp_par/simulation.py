@@ -8,6 +8,7 @@ detected on any rank stops every rank at the same step with the same message.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -37,7 +38,7 @@ from gimp_par.particles import (
     seed_blocks,
     seeded_id_count,
 )
-from gimp_par.pressure import PressureSolver, SolveStats, push_options
+from gimp_par.pressure import PressureSolver, SolveStats, choose_solver, push_options
 from gimp_par.step import (
     Physics,
     Stepper,
@@ -116,6 +117,15 @@ class Simulation:
         self.grid = self._make_grid(None)
         self._petsc_procs = self.grid.proc_sizes  # PETSc's process grid for this tank
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
+        # pressure.solver = "auto": the run's case names the solver it picked (the same on
+        # every rank, and again on a restart: it sees the seeded particles)
+        self.solver_choice = ""
+        if case.pressure.solver == "auto":
+            name, why = choose_solver(case, self.grid, self.parts.x, self.parts.y)
+            case = dataclasses.replace(
+                case, pressure=dataclasses.replace(case.pressure, solver=name))
+            self.case = case
+            self.solver_choice = f'pressure.solver = "auto" picked "{name}": {why}'
         push_options(case.pressure.petsc_options, case.pressure.solver)
         rho0 = case.fluid.density
         self.physics = Physics(

@@ -71,7 +71,7 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
     pressure (measured: 0.05% on the paper's 160 x 160 grid); the held cells carry the
     light phase's hydrostatic pressure; the matrix is symmetric."""
     case = load_case(ROOT / "cases/dam_break_cfl.toml",
-                     [*COARSE_BAND[:-1], "method.pressure_band=0"])
+                     [*COARSE_BAND[:-1], "method.pressure_band=0", "pressure.solver=gamg"])
     sim = Simulation(case, comm)
     dt = 0.0
     while sim.loop.t < 0.1:

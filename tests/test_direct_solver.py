@@ -53,7 +53,7 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
                                            .reshape(c.shape), (g.nyc, g.nxc))
             solver.destroy()
     finally:
-        push_options(case.pressure.petsc_options, case.pressure.solver)
+        push_options(sim.case.pressure.petsc_options, sim.case.pressure.solver)
     scale = float(np.abs(pressures["gamg"]).max())
     worst = float(np.abs(pressures["direct"] - pressures["gamg"]).max())
     print(f"band {band}: direct vs GAMG {worst / scale:.2e} of the largest pressure "
@@ -66,10 +66,10 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
 
 
 def test_solver_key() -> None:
-    """The default is GAMG; "direct" is accepted in an open tank; anything else, or
+    """The default is "auto"; "direct" is accepted in an open tank; anything else, or
     "direct" in a closed tank (singular matrix), names the key."""
     path = ROOT / "cases/dam_break_fast.toml"
-    assert load_case(path).pressure.solver == "gamg"
+    assert load_case(path).pressure.solver == "auto"
     assert load_case(path, ["pressure.solver=direct"]).pressure.solver == "direct"
     assert set(PRESSURE_SOLVERS) == {"gamg", "direct"}
     with pytest.raises(CaseError) as e:
@@ -137,3 +137,33 @@ def test_a_direct_solve_too_big_for_the_machine_stops_at_the_build(
     sim = Simulation(load_case(ROOT / "cases/dam_break_cfl.toml", over), comm)
     advance(sim, 1)
     sim.destroy()
+
+
+@pytest.mark.parametrize(("case_file", "over", "picked", "why"), [
+    ("dam_break_cfl.toml", COARSE, "direct", "1600 unknowns <= 10000"),
+    ("dam_break.toml", [], "gamg", "25600 unknowns > 10000"),
+    ("dam_break.toml", ["method.pressure_band=4"], "direct", "unknowns in the band"),
+    ("free_fall.toml", [], "gamg", "a closed tank"),
+    ("dam_break_cfl.toml", [*COARSE, "pressure.petsc_options.pc_gamg_threshold=0.02"],
+     "gamg", "set the preconditioner"),
+    ("dam_break_cfl.toml", [*COARSE, "memory"], "gamg", "would not fit"),
+])
+def test_auto_picks_the_solver_and_says_why(comm: MPI.Comm, monkeypatch: pytest.MonkeyPatch,
+                                            case_file: str, over: list[str], picked: str,
+                                            why: str) -> None:
+    """pressure.solver = "auto" (the default) runs the direct solve on a small open tank
+    (every cell or the band's at the start, at most 10^4), GAMG on a larger one, in a
+    closed tank, when the options set the preconditioner, or when the factor would not
+    fit (here a machine of 0.1 MiB per rank); the run's case names the pick."""
+    if "memory" in over:
+        over = [o for o in over if o != "memory"]
+        monkeypatch.setenv(MEMORY_ENV, "0.1")
+    sim = Simulation(load_case(ROOT / "cases" / case_file, over), comm)
+    choice = sim.solver_choice
+    solver = sim.case.pressure.solver
+    sim.destroy()
+    if comm.Get_size() > 4:  # the direct solve is not picked beyond 4 ranks
+        assert solver == "gamg", choice
+        return
+    assert solver == picked, choice
+    assert choice.startswith(f'pressure.solver = "auto" picked "{picked}"') and why in choice

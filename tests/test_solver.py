@@ -204,7 +204,7 @@ def test_closed_tank_and_viscosity_only_when_modelled(comm: MPI.Comm, tmp_path: 
 def test_failed_gamg_solve_falls_back_to_cg_icc(comm: MPI.Comm) -> None:
     """When CG + GAMG does not converge, the step is solved again with CG + ICC and the
     run goes on (the fallback is counted); the projected field is still divergence-free."""
-    case = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE_DAM)
+    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE_DAM, "pressure.solver=gamg"])
     sim = Simulation(case, comm)
     for _ in range(3):
         sim.stepper.step(sim.choose_dt())

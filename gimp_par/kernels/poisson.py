@@ -415,8 +415,9 @@ def project(
 
     pres: cell pressures (Pa) on the pressure DMDA's ghosted local array, origin
     (pi0, pj0); state: owned (ny, nx, 8) block for nodes `[ni0, ni1) x [nj0, nj1)`.
-    banded: a face whose cells in the tank are all held (FA_HELD) gets v = 0, the light
-    phase at rest.
+    banded: a face whose cells in the tank are all held (FA_HELD) gets v = 0 and v_old = 0,
+    the light phase at rest (so a face the steps between band builds skip keeps what the
+    build's pass gave it: test_band.py).
     """
     has_obstacles = obstacles.shape[0] > 0
     for j in range(nj0, nj1):
@@ -429,6 +430,7 @@ def project(
                 # prescribed u face (rule above the kernels; inline on purpose)
                 wall = False
                 u_wall = 0.0
+                uold = faces[jl, il, FA_UOLD]
                 if i == 0 and bkind[0, j] == 1:
                     wall = True
                     u_wall = bvel[0, j]
@@ -442,6 +444,7 @@ def project(
                 elif (banded and (i == 0 or faces[jl, il - 1, FA_HELD] > 0.5)
                       and (i == nxc or faces[jl, il, FA_HELD] > 0.5)):
                     unew = 0.0
+                    uold = 0.0  # the light phase at rest, its memory too (no mass here)
                 else:
                     if i == 0:
                         grad = pres[j - pj0, i - pi0] / (0.5 * h)
@@ -450,7 +453,7 @@ def project(
                     else:
                         grad = (pres[j - pj0, i - pi0] - pres[j - pj0, i - 1 - pi0]) / h
                     unew = faces[jl, il, FA_USTAR] - dt / faces[jl, il, FA_RHO_U] * grad
-                so[S_UOLD] = faces[jl, il, FA_UOLD]
+                so[S_UOLD] = uold
                 so[S_UNEW] = unew
                 so[S_UW] = faces[jl, il, FA_UW]
             else:
@@ -462,6 +465,7 @@ def project(
                 # prescribed v face (rule above the kernels; inline on purpose)
                 wall = False
                 v_wall = 0.0
+                vold = faces[jl, il, FA_VOLD]
                 if j == 0 and bkind[2, i] == 1:
                     wall = True
                     v_wall = bvel[2, i]
@@ -475,6 +479,7 @@ def project(
                 elif (banded and (j == 0 or faces[jl - 1, il, FA_HELD] > 0.5)
                       and (j == nyc or faces[jl, il, FA_HELD] > 0.5)):
                     vnew = 0.0
+                    vold = 0.0  # the light phase at rest, its memory too (no mass here)
                 else:
                     if j == 0:
                         grad = pres[j - pj0, i - pi0] / (0.5 * h)
@@ -483,7 +488,7 @@ def project(
                     else:
                         grad = (pres[j - pj0, i - pi0] - pres[j - 1 - pj0, i - pi0]) / h
                     vnew = faces[jl, il, FA_VSTAR] - dt / faces[jl, il, FA_RHO_V] * grad
-                so[S_VOLD] = faces[jl, il, FA_VOLD]
+                so[S_VOLD] = vold
                 so[S_VNEW] = vnew
                 so[S_VW] = faces[jl, il, FA_VW]
             else:
