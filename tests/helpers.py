@@ -111,18 +111,19 @@ def factor_nonzeros(A, ordering: str) -> int:
 
 
 # GAMG's set-up sums the off-process parts of its coarse operators in the order the
-# messages arrive, so on a process grid split both ways (2 x 2 and up) two runs of one
-# case differ at round-off from the first step (2e-13 m), and the difference grows with
-# the flow's sensitivity: 3e-10 m in particle position after 52 steps of the coarse dam
-# break (tests/test_band.py). CG + Jacobi or block Jacobi and the direct solve are bit for
-# bit on 4 ranks; so is GAMG on a single row or column of ranks (docs/performance.md).
+# messages arrive, so wherever a rank hears from more than one other (3 ranks and up) two
+# runs of one case can differ at round-off: on 2 x 2 from the first step (2e-13 m),
+# growing with the flow's sensitivity to 3e-10 m in particle position after 52 steps of
+# the coarse dam break (tests/test_band.py); on 3 x 1 now and then (1.1e-16 m in 1 of 4
+# runs of the still tank). CG + Jacobi or block Jacobi and the direct solve are bit for
+# bit on 4 ranks; GAMG is on 1 and 2 (docs/performance.md).
 GAMG_ROUNDOFF_BOUND = {"x": 1e-8, "y": 1e-8, "u": 1e-6, "v": 1e-6}  # m, m/s
 
 
 def bit_reproducible(solver: str, proc_sizes: tuple[int, int]) -> bool:
     """Whether two runs of one case with this pressure solver on this process grid
     (px, py) are bit for bit the same."""
-    return solver != "gamg" or min(proc_sizes) == 1
+    return solver != "gamg" or proc_sizes[0] * proc_sizes[1] <= 2
 
 
 def assert_same_particles(a: dict, b: dict, exact: bool, comm: MPI.Comm) -> None:

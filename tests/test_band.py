@@ -177,7 +177,7 @@ def test_faces_beyond_the_active_box_need_no_pass(comm: MPI.Comm, solver: str) -
     active box (all between held cells, left at rest by the build's pass). Over the
     coarse dam break to 0.2 s (CFL step, so v* there would change with dt), that run is
     bit for bit the run that passes over every face at every step, and the box is
-    smaller than the rank's nodes on most steps. (GAMG on a process grid split both ways is
+    smaller than the rank's nodes on most steps. (GAMG on 3 ranks or more is
     not bit for bit with itself: there, within helpers.GAMG_ROUNDOFF_BOUND.)"""
     case = load_case(ROOT / "cases/dam_break_cfl.toml",
                      [*COARSE_BAND, f"pressure.solver={solver}"])
