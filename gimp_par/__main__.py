@@ -162,6 +162,15 @@ def _connect_checkpoints(sim: object, out: object, run_dir: Path) -> None:
         sim.inject_fault = (int(rank_s), int(step_s))
 
 
+def _remove_if_empty(run_dir: Path) -> None:
+    """Remove a run directory this run created and left empty (its snapshots/ too)."""
+    for d in (run_dir / "snapshots", run_dir):
+        try:
+            d.rmdir()
+        except OSError:
+            return
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (collective)."""
     argv = list(sys.argv if argv is None else argv)
@@ -257,7 +266,12 @@ def main(argv: list[str] | None = None) -> int:
     nranks = comm.Get_size()
     prov = provenance(argv, nranks, list(case.overrides))
     t0 = time.perf_counter()
-    sim = Simulation(case, comm)
+    try:
+        sim = Simulation(case, comm)
+    except CaseError as e:  # a split the case cannot use (the same on every rank)
+        if restart_meta is None and comm.rank == 0:
+            _remove_if_empty(run_dir)
+        return fail(str(e), EXIT_BAD_INPUT)
     resume = None
     if restart_meta is not None:
         from gimp_par.checkpoint import restore_checkpoint

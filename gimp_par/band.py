@@ -32,6 +32,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from gimp_par.errors import CaseError
 from gimp_par.grid import Box, Grid
 from gimp_par.kernels import band as kband
 from gimp_par.kernels.gimp import F_MC
@@ -48,10 +49,10 @@ class PressureBand:
             raise ValueError(f"method.pressure_band = {width}: must be 0 or >= {MARGIN}")
         lx, ly = (np.diff(r) for r in (grid.cell_ranges_x, grid.cell_ranges_y))
         if min(lx.min(), ly.min()) < width + 1:
-            raise ValueError(
-                f"method.pressure_band = {width} needs at least {width + 1} cells per rank "
-                f"in each direction; got ownership ranges x={lx.tolist()} y={ly.tolist()}: "
-                "use fewer ranks or a narrower band")
+            raise CaseError(
+                "method.pressure_band", width, f"needs at least {width + 1} cells per rank "
+                f"in each direction; the ranks own x={lx.tolist()} y={ly.tolist()} cells: "
+                "use fewer ranks or a narrower band (0 = none)")
         self.grid = grid
         self.width = width
         self.da = PETSc.DMDA().create(

@@ -602,6 +602,20 @@ def _default_fit_radius(values: dict[str, Any], source: str) -> float:
     return 2.0
 
 
+# the pressure band of an open tank under scheme "rate" (docs/method.md, "Pressure band"):
+# d = 4 changed the dam break's front and height by at most 0.05 points at a/h = 20, 40
+# and 80 and ran 1.4-2.5 times faster (docs/study_pressure_band_results.md)
+DEFAULT_PRESSURE_BAND = 4
+
+
+def _default_band(values: dict[str, Any], source: str) -> int:
+    if values["method.scheme"] == "paper":  # the paper solves every cell
+        return 0
+    is_open = (any(values[f"tank.walls.{side}"] == "open" for side in SIDES)
+               or bool(values.get("outflows")))
+    return DEFAULT_PRESSURE_BAND if is_open else 0
+
+
 def _wall(side: str, default: str) -> Key:
     return Key(side, STR, default, f"Boundary condition of the {side} side.",
                check=one_of(*WALL_TYPES))
@@ -760,11 +774,16 @@ SCHEMA: tuple[Table, ...] = (
             "\"particle\" = v_p^n + dt (g - <grad p>/rho) (METHOD.md's proposal). The paper "
             "gives no formula; docs/validation.md measures both.",
             check=one_of("particle", "grid")),
-        Key("pressure_band", INT, 0, "Cells the pressure solve treats as unknowns: 0 = "
+        Key("pressure_band", INT, Derived(
+            "4 in an open tank (an open side or an outflow) under scheme \"rate\"; 0 in a "
+            "closed tank and under scheme \"paper\"", _default_band),
+            "Cells the pressure solve treats as unknowns: 0 = "
             "every cell (the paper); d >= 2 = only the cells within d cells of particle "
             "mass, the others held at the light phase's hydrostatic pressure with the "
             "light phase at rest there (not in the paper: docs/method.md, section "
-            "Pressure band, measures the trade). Needs an open side or an outflow.",
+            "Pressure band, measures the trade: d = 4 moves the dam break's front and height "
+            "by at most 0.05 points and runs 1.4-2.5 times faster). Needs an open side or an "
+            "outflow.",
             "cells", Check("0 or an integer in [2, 64]", lambda v: v == 0 or 2 <= v <= 64),
             note="each rank needs d + 1 cells per direction"),
     )),

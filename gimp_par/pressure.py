@@ -359,9 +359,14 @@ class PressureSolver:
         return self.faces
 
     def band_state(self) -> np.ndarray | None:
-        """The owned cells' mass flags (uint8) of the band's last build, which a checkpoint
-        stores (None without a band)."""
-        return None if self.band is None else self.band.built_mass
+        """The owned cells' mass flags (uint8) of the band the next step solves on, which a
+        checkpoint stores and a re-split carries over: a restore still pending, else the
+        last build's; None without a band or before its first build."""
+        if self.band is None:
+            return None
+        if self._restore_band is not None:
+            return self._restore_band
+        return self.band.built_mass if self.band.built else None
 
     def restore_band(self, built_mass: np.ndarray) -> None:
         """Have the next update_band rebuild the band from a checkpoint's mass flags of

@@ -231,6 +231,9 @@ class Simulation:
         pres = self.solver.x.getArray(readonly=True).reshape(self.solver.owned_cells.shape)
         pres = pres.copy()
         state = old.state_owned()
+        band = self.solver.band_state()  # the band's last build, on the old grid's cells
+        band = None if band is None else band.copy()
+        old_cell_boxes = [old.rank_cell_box(r) for r in range(size)]
         floats, ints = self.parts.pack(np.arange(self.parts.n))
         timers, fallbacks = self.stepper.timers, self.solver.fallbacks
         self.solver.destroy()
@@ -244,6 +247,13 @@ class Simulation:
         self.parts.n = 0
         self.parts.append(floats, ints)
         self._make_solvers()
+        if band is not None:
+            # the new solver solves on the band the old one had, so a re-split (which a
+            # different rank count does at other steps, or not at all) never rebuilds it
+            new_cell_boxes = [g.rank_cell_box(r) for r in range(size)]
+            moved = balance.move_boxes(comm, old_cell_boxes, new_cell_boxes,
+                                       band.astype(np.float64)[..., None])
+            self.solver.restore_band(moved[..., 0] > 0.5)
         pres = balance.move_boxes(comm, old_cells, self.solver.rank_cells, pres)
         self.stepper.timers = timers
         self.solver.fallbacks = fallbacks

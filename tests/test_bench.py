@@ -102,7 +102,8 @@ def test_run_benchmark_is_collective_and_consistent(comm: MPI.Comm) -> None:
 def test_band_counts_its_unknowns_and_builds(comm: MPI.Comm) -> None:
     """With a pressure band the benchmark reports the rows solved and the band's builds;
     without one every cell is solved."""
-    plain = load_case(ROOT / "cases/dam_break_cfl.toml", COARSE[1::2])
+    plain = load_case(ROOT / "cases/dam_break_cfl.toml",
+                      [*COARSE[1::2], "method.pressure_band=0"])
     r = bench.run_benchmark(plain, comm, steps=3, warmup=1)
     assert r["pressure_unknowns"]["mean"] == 40 * 40 and r["pressure_unknowns"]["band_cells"] == 0
     banded = load_case(ROOT / "cases/dam_break_cfl.toml",

@@ -97,14 +97,17 @@ def test_dam_break_matches_the_paper():
 
 def test_dam_break_cfl_differs_only_in_the_step():
     """The same scene and method parameters; the step, and the scheme with its derived
-    pressure fit radius ("paper" for the paper's case, the default "rate" for CFL)."""
+    pressure fit radius and band ("paper" for the paper's case, the default "rate" for
+    CFL)."""
     a = load_case(CASES / "dam_break.toml")
     b = load_case(CASES / "dam_break_cfl.toml")
     assert b.time.dt is None and b.time.cfl == 0.5 and b.time.dt_max == math.inf
     assert not b.time.fixed_dt
     assert (a.method.scheme, b.method.scheme) == ("paper", "rate")
     assert (a.method.pressure_fit_radius, b.method.pressure_fit_radius) == (2.7, 2.0)
-    assert dataclasses.replace(a.method, scheme="rate", pressure_fit_radius=2.0) == b.method
+    assert (a.method.pressure_band, b.method.pressure_band) == (0, 4)
+    assert dataclasses.replace(a.method, scheme="rate", pressure_fit_radius=2.0,
+                               pressure_band=4) == b.method
     same = ("tank", "grid", "particles", "fluid", "physics", "output", "probes",
             "pressure")
     for field in same:
@@ -127,7 +130,13 @@ def test_defaults():
     assert c.particles.spacing == 0.01 and c.particles.per_cell == 1
     assert c.fluid.density == 1000.0 and c.fluid.blocks[0].u == 0.0
     assert c.physics.gravity == (0.0, -9.8)
-    assert c.method == c.method.__class__("rate", 0.9, 0.1, 2.7, 2.0, 1e-3, 1.5)
+    # an open tank under scheme "rate": the pressure band of 4 cells by default
+    assert c.method == c.method.__class__("rate", 0.9, 0.1, 2.7, 2.0, 1e-3, 1.5,
+                                          pressure_band=4)
+    closed = parse_case(MINIMAL, "<closed>", ["tank.walls.top=free-slip"])
+    assert closed.method.pressure_band == 0
+    paper = parse_case(MINIMAL, "<paper>", ["method.scheme=paper"])
+    assert paper.method.pressure_band == 0
     assert c.time.dt_max == math.inf and c.time.dt_min == 1e-9
     assert c.output.interval == 0.5 / 20
     assert c.output.timeseries_interval == 0.5 / 200

@@ -76,7 +76,7 @@ def test_a_whole_tank_direct_solve_too_big_is_refused_before_anything_is_written
     out = tmp_path / "run"
     args = ["cases/dam_break_cfl.toml", "--out", str(out), "--set", "pressure.solver=direct",
             "--set", "grid.cell_size=0.0146", "--set", "particles.spacing=0.0146",
-            "--set", "time.end=0.01", "--quiet"]
+            "--set", "time.end=0.01", "--set", "method.pressure_band=0", "--quiet"]
     monkeypatch.setenv("GIMP_PAR_RANK_MEMORY_MIB", "1")
     res = run(args)
     assert res.returncode == 2, res.stderr

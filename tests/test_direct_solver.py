@@ -140,13 +140,16 @@ def test_a_direct_solve_too_big_for_the_machine_stops_at_the_build(
 
 
 @pytest.mark.parametrize(("case_file", "over", "picked", "why"), [
-    ("dam_break_cfl.toml", COARSE, "direct", "1600 unknowns <= 10000"),
+    ("dam_break_cfl.toml", [*COARSE, "method.pressure_band=0"], "direct",
+     "1600 unknowns <= 10000"),
+    ("dam_break_cfl.toml", COARSE, "direct", "unknowns in the band"),
     ("dam_break.toml", [], "gamg", "25600 unknowns > 10000"),
     ("dam_break.toml", ["method.pressure_band=4"], "direct", "unknowns in the band"),
     ("free_fall.toml", [], "gamg", "a closed tank"),
     ("dam_break_cfl.toml", [*COARSE, "pressure.petsc_options.pc_gamg_threshold=0.02"],
      "gamg", "set the preconditioner"),
-    ("dam_break_cfl.toml", [*COARSE, "memory"], "gamg", "would not fit"),
+    ("dam_break_cfl.toml", [*COARSE, "method.pressure_band=0", "memory"], "gamg",
+     "would not fit"),
 ])
 def test_auto_picks_the_solver_and_says_why(comm: MPI.Comm, monkeypatch: pytest.MonkeyPatch,
                                             case_file: str, over: list[str], picked: str,

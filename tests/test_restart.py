@@ -152,9 +152,12 @@ def test_restart_a_two_rank_checkpoint_on_one_rank(tmp_path: Path, reference: Pa
 
 @pytest.fixture(scope="module")
 def reference4(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The uninterrupted run on 4 ranks (a 2 x 2 process grid), to 0.2 s."""
+    """The uninterrupted run on 4 ranks (a 2 x 2 process grid), to 0.2 s, with GAMG: on 8
+    ranks "auto" would pick GAMG where 4 pick the direct solve (the rank limit), and this
+    compares restarts, not solvers."""
     out = tmp_path_factory.mktemp("ref4") / "run"
-    res = run([*CASE, "--set", "time.end=0.2", "--out", str(out)], nranks=4)
+    res = run([*CASE, "--set", "time.end=0.2", "--set", "pressure.solver=gamg",
+               "--out", str(out)], nranks=4)
     assert res.returncode == 0, res.stderr
     return out
 

@@ -54,8 +54,10 @@ def test_paper_sph_radius_lets_still_water_drift(comm: MPI.Comm) -> None:
 
 
 def test_projection_is_divergence_free_and_solver_converges(comm: MPI.Comm) -> None:
-    """After each projection |div v| is at solver tolerance; KSP iterations stay bounded."""
-    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE_DAM, "time.end=1.0"])
+    """After each projection |div v| is at solver tolerance in every cell (no band: a held
+    cell next to the band is not constrained); KSP iterations stay bounded."""
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_DAM, "time.end=1.0", "method.pressure_band=0"])
     sim = Simulation(case, comm)
     g = sim.grid
     worst, its = 0.0, []
@@ -204,7 +206,8 @@ def test_closed_tank_and_viscosity_only_when_modelled(comm: MPI.Comm, tmp_path: 
 def test_failed_gamg_solve_falls_back_to_cg_icc(comm: MPI.Comm) -> None:
     """When CG + GAMG does not converge, the step is solved again with CG + ICC and the
     run goes on (the fallback is counted); the projected field is still divergence-free."""
-    case = load_case(ROOT / "cases/dam_break_cfl.toml", [*COARSE_DAM, "pressure.solver=gamg"])
+    case = load_case(ROOT / "cases/dam_break_cfl.toml",
+                     [*COARSE_DAM, "pressure.solver=gamg", "method.pressure_band=0"])
     sim = Simulation(case, comm)
     for _ in range(3):
         sim.stepper.step(sim.choose_dt())
