@@ -88,6 +88,19 @@ def test_a_whole_tank_direct_solve_too_big_is_refused_before_anything_is_written
     assert run(args).returncode == 0
 
 
+def test_a_default_band_too_wide_for_the_ranks_is_refused(tmp_path: Path) -> None:
+    """The default pressure band (4 cells) needs 5 cells per rank in each direction: a tank
+    4 cells wide is refused with one line naming the key, exit 2, and no run directory."""
+    out = tmp_path / "run"
+    res = run(["cases/hydrostatic.toml", "--out", str(out), "--set", "tank.width=0.1",
+               "--set", "fluid.blocks[0].x=[0.0, 0.1]", "--set", "grid.cell_size=0.025",
+               "--set", "particles.spacing=0.025", "--set", "time.end=0.01"], nranks=1)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "method.pressure_band = 4" in lines[0], res.stderr
+    assert not out.exists()
+
+
 def test_unknown_option_and_missing_file(tmp_path: Path) -> None:
     res = run(["cases/dam_break_cfl.toml", "--out", str(tmp_path / "r"), "--bogus"])
     assert res.returncode == 2
