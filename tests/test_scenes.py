@@ -39,6 +39,9 @@ def test_wavy_block_seeds_the_particles_the_case_counts(comm: MPI.Comm) -> None:
     sim.destroy()
 
 
+# one rank only (CI time): a check of the scheme against theory; the decomposition of
+# such flows is tested across 1-8 ranks in test_ranks.py
+@pytest.mark.serial_only
 def test_standing_wave_period_against_linear_theory(comm: MPI.Comm) -> None:
     """20 and 40 cells of depth: within 5% and 3% of T = 2 pi / sqrt(g k tanh(k d)), and
     the error falls with h (measured: 3.5%, 2.0%; first order in h)."""
@@ -166,6 +169,7 @@ def test_dam_break_over_an_obstacle(comm: MPI.Comm) -> None:
     sim.destroy()
 
 
+@pytest.mark.serial_only  # as the standing wave; inflow across ranks: test_ranks.py's channel
 def test_filling_tank_against_hydrostatics(comm: MPI.Comm) -> None:
     """cases/filling_tank.toml as it is (40 x 40 cells, 2 x 2 per cell): every inflowed
     particle arrives and none is lost, the bottom pressure follows the rising level
