@@ -151,8 +151,7 @@ class PressureBand:
         cells (after migration). One ghost fill; the band itself is left as it is
         (collective)."""
         g, oc, gb = self.grid, self.grid.owned_cells, self.ghost
-        ci = np.clip(np.floor(x / g.h).astype(np.int64), 0, g.nxc - 1)
-        cj = np.clip(np.floor(y / g.h).astype(np.int64), 0, g.nyc - 1)
+        ci, cj = g.cells_of(x, y)
         mine = (ci >= oc.i0) & (ci < oc.i1) & (cj >= oc.j0) & (cj < oc.j1)
         occupied = np.zeros(oc.shape, np.uint8)
         occupied[cj[mine] - oc.j0, ci[mine] - oc.i0] = 1

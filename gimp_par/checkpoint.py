@@ -246,9 +246,8 @@ def restore_checkpoint(sim: Simulation, path: Path, meta: dict[str, Any]) -> dic
     if not same_ranks:
         # to the owner of each particle's cell; the received rows keep the stored order
         # (by source rank, then row: balance.move_rows)
-        ci = np.clip(np.floor(floats[:, 0] / g.h).astype(np.int64), 0, g.nxc - 1)
-        cj = np.clip(np.floor(floats[:, 1] / g.h).astype(np.int64), 0, g.nyc - 1)
-        floats, ints = balance.move_rows(comm, g.owner_of_cells(ci, cj), floats, ints)
+        owners = g.owner_of_cells(*g.cells_of(floats[:, 0], floats[:, 1]))
+        floats, ints = balance.move_rows(comm, owners, floats, ints)
     p.n = 0
     p.append(floats, ints)
     sim.solver.x.setArray(np.ascontiguousarray(block, dtype=np.float64).ravel())

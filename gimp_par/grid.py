@@ -159,6 +159,13 @@ class Grid:
         """Tank width and height (m)."""
         return (self.nxc * self.h, self.nyc * self.h)
 
+    def cells_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (column, row) of the cell holding each point (x, y) (m), clipped into the
+        tank (int64)."""
+        ci = np.clip(np.floor(x / self.h).astype(np.int64), 0, self.nxc - 1)
+        cj = np.clip(np.floor(y / self.h).astype(np.int64), 0, self.nyc - 1)
+        return ci, cj
+
     def owner_of_cells(self, ci: np.ndarray, cj: np.ndarray) -> np.ndarray:
         """The rank owning each cell `(ci, cj)` (PETSc rank order: i fastest)."""
         px, _ = self.proc_sizes

@@ -241,9 +241,8 @@ class Simulation:
         self.grid = g = self._make_grid(ownership)
         new_nodes = [g.rank_node_box(r) for r in range(size)]
         state = balance.move_boxes(comm, old_nodes, new_nodes, state)
-        ci = np.clip(np.floor(floats[:, 0] / g.h).astype(np.int64), 0, g.nxc - 1)
-        cj = np.clip(np.floor(floats[:, 1] / g.h).astype(np.int64), 0, g.nyc - 1)
-        floats, ints = balance.move_rows(comm, g.owner_of_cells(ci, cj), floats, ints)
+        owners = g.owner_of_cells(*g.cells_of(floats[:, 0], floats[:, 1]))
+        floats, ints = balance.move_rows(comm, owners, floats, ints)
         self.parts.n = 0
         self.parts.append(floats, ints)
         self._make_solvers()

@@ -14,39 +14,29 @@ echo "== ruff"
 "$venv/bin/ruff" check gimp_par tests
 echo "== pytest, 1 rank"
 "$py" -m pytest -q tests "$@"
-echo "== pytest, 2 ranks (mpiexec -n 2)"
-logdir=$(mktemp -d)
-set +e
-timeout 1200 mpiexec.mpich -n 2 bash scripts/rank_pytest.sh "$logdir" -q -m "not serial_only" tests "$@"
-rc=$?
-set -e
-if [ $rc -ne 0 ]; then
-  echo "== 2-rank pytest failed (exit $rc); rank 1 output:"
-  cat "$logdir"/rank1.log || true
-  exit $rc
-fi
-echo "== pytest, 3 ranks (3 x 1): the rank-count and band tests"
-logdir=$(mktemp -d)
-set +e
-timeout 600 bash scripts/mpirun.sh -n 3 bash scripts/rank_pytest.sh "$logdir" -q -m "not serial_only" \
-  tests/test_ranks.py tests/test_band.py "$@"
-rc=$?
-set -e
-if [ $rc -ne 0 ]; then
-  echo "== 3-rank pytest failed (exit $rc); rank 1 output:"
-  cat "$logdir"/rank1.log || true
-  exit $rc
-fi
-echo "== pytest, 4 ranks (2 x 2): the decomposition tests"
-logdir=$(mktemp -d)
-set +e
-timeout 900 bash scripts/mpirun.sh -n 4 bash scripts/rank_pytest.sh "$logdir" -q -m "not serial_only" \
-  tests/test_ranks.py tests/test_band.py tests/test_transfers_parallel.py tests/test_restart.py \
-  tests/test_balance.py tests/test_direct_solver.py "$@"
-rc=$?
-set -e
-if [ $rc -ne 0 ]; then
-  echo "== 4-rank pytest failed (exit $rc); rank 1 output:"
-  cat "$logdir"/rank1.log || true
-fi
-exit $rc
+extra=("$@")
+# run_leg N TIMEOUT LABEL TESTS...: pytest on N ranks (scripts/mpirun.sh: plain mpiexec
+# unless N exceeds the cores), the tests not marked serial_only; rank 1's log on failure
+run_leg() {
+  local n=$1 limit=$2 label=$3
+  shift 3
+  echo "== pytest, $n ranks$label"
+  local logdir rc
+  logdir=$(mktemp -d)
+  set +e
+  timeout "$limit" bash scripts/mpirun.sh -n "$n" bash scripts/rank_pytest.sh "$logdir" -q \
+    -m "not serial_only" "$@" "${extra[@]}"
+  rc=$?
+  set -e
+  if [ $rc -ne 0 ]; then
+    echo "== $n-rank pytest failed (exit $rc); rank 1 output:"
+    cat "$logdir"/rank1.log || true
+  fi
+  return $rc
+}
+run_leg 2 1200 "" tests || exit $?
+run_leg 3 600 " (3 x 1): the rank-count and band tests" tests/test_ranks.py tests/test_band.py \
+  || exit $?
+run_leg 4 900 " (2 x 2): the decomposition tests" tests/test_ranks.py tests/test_band.py \
+  tests/test_transfers_parallel.py tests/test_restart.py tests/test_balance.py \
+  tests/test_direct_solver.py

@@ -85,6 +85,17 @@ def _run(case, comm: MPI.Comm, steps: int) -> tuple[Simulation, list[dict]]:
     return sim, rows
 
 
+def _particle_mismatch(one: dict, every: dict) -> str:
+    """The first particle field that differs beyond ACROSS ("" if none), ids first."""
+    if not np.array_equal(one["gid"], every["gid"]):
+        return f"particle ids differ ({one['gid'].size} against {every['gid'].size})"
+    for key, bound in ACROSS.items():
+        d = float(np.max(np.abs(one[key] - every[key])))
+        if not d <= bound:
+            return f"{key}: {d:.3e} > {bound:.0e}"
+    return ""
+
+
 def _series_mismatch(one: list[dict], every: list[dict]) -> str:
     """The first time-series value that differs beyond its bound ("" if none)."""
     keys = [k for k in one[0] if k.startswith("p_")] + list(SERIES)
@@ -144,17 +155,8 @@ def test_all_ranks_agree_with_one(comm: MPI.Comm, name: str, solver: str) -> Non
         alone, rows_alone = _run(case, MPI.COMM_SELF, STEPS)
         one = _gathered(alone, MPI.COMM_SELF)
         alone.destroy()
-        bad = _series_mismatch(rows_alone, rows)
-        if bad:
-            pass
-        elif not np.array_equal(one["gid"], everyone["gid"]):
-            bad = f"particle ids differ ({one['gid'].size} against {everyone['gid'].size})"
-        else:
-            for key, bound in ACROSS.items():
-                d = float(np.max(np.abs(one[key] - everyone[key])))
-                if not d <= bound:
-                    bad = f"{key}: {d:.3e} > {bound:.0e}"
-                    break
+        bad = _series_mismatch(rows_alone, rows) or _particle_mismatch(one, everyone)
+        if not bad:
             probes = [k for k in rows[0] if k.startswith("p_")]
             dp = max([abs(a[k] - b[k]) for a, b in zip(rows_alone, rows, strict=True)
                       for k in probes], default=0.0)
