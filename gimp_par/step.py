@@ -148,28 +148,25 @@ class Stepper:
             alpha, out_u, out_v,
         )
 
-    def move_velocity(self, state: np.ndarray, dt: float
+    def move_velocity(self, state: np.ndarray, dt: float, u0: np.ndarray, v0: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, int]:
         """The velocity (m/s) that moves the particles over dt (s): their own velocity
         plus the midpoint correction of the grid's, `v_g(x + dt/2 v_g(x)) - v_g(x)`
-        (v_g: the PIC interpolation of the projected v^{n+1}). For a divergence-free v_g
-        the move then keeps the particles' area to O(dt^4) per step, against O(dt^2) for
-        x += dt v (docs/method.md section 6). Also returns the count of reads beyond the
-        ghosts (0 = fine)."""
+        (v_g: the PIC interpolation of the projected v^{n+1}; u0, v0: v_g(x), from the
+        step's G2P pass). For a divergence-free v_g the move then keeps the particles'
+        area to O(dt^4) per step, against O(dt^2) for x += dt v (docs/method.md section
+        6). Also returns the count of reads beyond the ghosts (0 = fine)."""
         p, g = self.parts, self.grid
         n = p.n
-        u0, v0 = self.work("pic_u0", n), self.work("pic_v0", n)
         u1, v1 = self.work("pic_u1", n), self.work("pic_v1", n)
         xm, ym = self.work("mid_x", n), self.work("mid_y", n)
         gi0, gj0 = g.origin
-        bad = gimp.g2p(p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
-                       state, 0.0, u0, v0)
         np.multiply(u0, 0.5 * dt, out=xm)
         xm += p.x[:n]
         np.multiply(v0, 0.5 * dt, out=ym)
         ym += p.y[:n]
-        bad += gimp.g2p(xm, ym, u0, v0, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
-                        state, 0.0, u1, v1)
+        bad = gimp.g2p(xm, ym, u0, v0, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
+                       state, 0.0, u1, v1)
         mu, mv = self.work("move_u", n), self.work("move_v", n)
         np.subtract(u1, u0, out=mu)
         mu += p.u[:n]
@@ -234,15 +231,18 @@ class Stepper:
         gi0, gj0 = g.origin
         u_mpm, v_mpm = self.work("u_mpm", n), self.work("v_mpm", n)
         grid_base = ph.has_sph and ph.sph_velocity_base == "grid"
-        if grid_base:
+        midpoint = ph.scheme != "paper"
+        du, dv = self.work("du", n), self.work("dv", n)
+        if grid_base or midpoint:
             # method.sph_velocity_base = "grid": v_SPH starts from the grid's velocity
             # before its pressure push, v_MPM + S(v* - v^{n+1}) (PIC weights; gravity is
-            # in v*), interpolated in the same pass as v_MPM
-            du, dv = self.work("du", n), self.work("dv", n)
-            bad += gimp.g2p_with_increment(
+            # in v*), interpolated in the same pass as v_MPM; so is v_PIC, where the
+            # move's midpoint correction starts ("rate")
+            pic_u, pic_v = self.work("pic_u0", n), self.work("pic_v0", n)
+            fu, fv = ((poisson.FA_USTAR, poisson.FA_VSTAR) if grid_base else (-1, -1))
+            bad += gimp.g2p_with_pic(
                 p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, state,
-                alpha, u_mpm, v_mpm, self.solver.faces, poisson.FA_USTAR,
-                poisson.FA_VSTAR, du, dv)
+                alpha, u_mpm, v_mpm, self.solver.faces, fu, fv, du, dv, pic_u, pic_v)
         else:
             bad += self.grid_to_particles(state, alpha, u_mpm, v_mpm)
         t0 = T.add("g2p", t0)
@@ -353,8 +353,8 @@ class Stepper:
         )
         keep = self.work("keep", n, np.bool_)
         mu, mv = p.u, p.v
-        if ph.scheme != "paper":
-            mu, mv, far = self.move_velocity(state, dt_move)
+        if midpoint:
+            mu, mv, far = self.move_velocity(state, dt_move, pic_u, pic_v)
             bad += far
         removed = advance_particles(
             p.x, p.y, p.u, p.v, mu, mv, n, dt_move, self.half_width, g.bkind, lx, ly, g.h,

@@ -389,3 +389,31 @@ def test_cell_index_and_sort_key():
     key = np.empty(n, np.int64)
     gk.sort_key(x, y, n, H, NXC, key)
     np.testing.assert_array_equal(key, cj * NXC + ci)
+
+
+@pytest.mark.parametrize("with_increment", [True, False])
+def test_g2p_with_pic_gives_the_pic_velocity_of_the_same_pass(with_increment: bool):
+    """g2p_with_pic writes g2p_with_increment's outputs bit for bit, and v_PIC equal to a
+    PIC g2p (alpha = 0) bit for bit, the particle's own velocity where no weight is
+    included: the move's midpoint correction (step.move_velocity) starts from it."""
+    rng = np.random.default_rng(9)
+    l, alpha, n = H / 4, 0.9, 300
+    x, y = _random_particles(rng, n, l)
+    up, vp = rng.standard_normal(n), rng.standard_normal(n)
+    st = _random_state(rng, 0.5)
+    star = rng.standard_normal((*st.shape[:2], 3))
+    fu, fv = (2, 0) if with_increment else (-1, -1)
+    ou, ov, du, dv, pu, pv = (np.full(n, np.nan) for _ in range(6))
+    assert gk.g2p_with_pic(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha, ou, ov,
+                           star, fu, fv, du, dv, pu, pv) == 0
+    ru, rv, rdu, rdv = (np.full(n, np.nan) for _ in range(4))
+    assert gk.g2p_with_increment(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha,
+                                 ru, rv, star, fu, fv, rdu, rdv) == 0
+    np.testing.assert_array_equal(ou, ru)
+    np.testing.assert_array_equal(ov, rv)
+    np.testing.assert_array_equal(du, rdu)  # both nan when no increment is asked for
+    np.testing.assert_array_equal(dv, rdv)
+    assert gk.g2p(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, 0.0, ru, rv) == 0
+    np.testing.assert_array_equal(pu, ru)
+    np.testing.assert_array_equal(pv, rv)
+    assert 0 < int((ru == up).sum()) < n // 5  # some particles see no included weight

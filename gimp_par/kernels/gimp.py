@@ -286,9 +286,10 @@ def _gather3x3(state, fold, fnew, fw, star, fstar, i0, j0, sx, sy, imax, jmax, g
 
 @_jit
 def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-         star, fustar, fvstar, out_du, out_dv):
+         star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, want_pic):
     """g2p, and with fustar >= 0 also the PIC interpolation of star - new (see
-    g2p_with_increment) in the same pass."""
+    g2p_with_increment) in the same pass; with want_pic, v_PIC itself into pic_u, pic_v
+    (the particle's own velocity where the included weight sum is 0)."""
     gny = state.shape[0]
     gnx = state.shape[1]
     inv_h = 1.0 / h
@@ -312,10 +313,14 @@ def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
             out_u[p] = alpha * (up + sd / sw) + beta * (sn / sw)
             if fustar >= 0:
                 out_du[p] = si / sw
+            if want_pic:
+                pic_u[p] = sn / sw
         else:
             out_u[p] = up
             if fustar >= 0:
                 out_du[p] = 0.0
+            if want_pic:
+                pic_u[p] = up
         # v faces: x off 1/2, y off 0
         sw, sn, sd, si, nb = _gather3x3(state, S_VOLD, S_VNEW, S_VW, star, fvstar, ib, ja,
                                         sxb, sya, nxc - 1, nyc, gi0, gj0, gnx, gny)
@@ -324,10 +329,14 @@ def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
             out_v[p] = alpha * (vp + sd / sw) + beta * (sn / sw)
             if fvstar >= 0:
                 out_dv[p] = si / sw
+            if want_pic:
+                pic_v[p] = sn / sw
         else:
             out_v[p] = vp
             if fvstar >= 0:
                 out_dv[p] = 0.0
+            if want_pic:
+                pic_v[p] = vp
     return bad
 
 
@@ -342,7 +351,7 @@ def g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v):
     weight reads at valid locations outside the local array (0 = fine).
     """
     return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-                state, -1, -1, out_u, out_v)
+                state, -1, -1, out_u, out_v, out_u, out_v, False)
 
 
 @_jit
@@ -353,7 +362,16 @@ def g2p_with_increment(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, ou
     into out_dv); 0 where the included weight sum is 0. star: local ghosted array of
     the same (gny, gnx) layout (the pressure solve's faces: v* - v^{n+1}, m/s)."""
     return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-                star, fustar, fvstar, out_du, out_dv)
+                star, fustar, fvstar, out_du, out_dv, out_du, out_dv, False)
+
+
+@_jit
+def g2p_with_pic(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
+                 star, fustar, fvstar, out_du, out_dv, pic_u, pic_v):
+    """g2p_with_increment (fustar = fvstar = -1: none), and in the same pass v_PIC
+    (m/s) into pic_u, pic_v: the move's midpoint correction starts from it."""
+    return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
+                star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, True)
 
 
 # ----------------------------------------------------------------------------------
