@@ -44,7 +44,6 @@ exits 0 when every figure is within its tolerance, 1 when one is not, 2 on bad i
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
@@ -53,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from gimp_par import rundir
 from gimp_par.case import Case, CaseError, parse_case
 
 STANDING_WAVE_TOLERANCE = 0.03  # at 40 cells of depth (first order in h: 3.5% at 20, 2.0% at 40)
@@ -68,17 +68,14 @@ def load_run(run_dir: Path) -> tuple[Case, dict[str, np.ndarray]]:
     """The case of a finished run (with its overrides) and its time series by column."""
     run_dir = Path(run_dir)
     try:
-        text = (run_dir / "case.toml").read_text(encoding="utf-8")
-        info = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
-        with (run_dir / "timeseries.csv").open(encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
-    except (OSError, ValueError) as e:
+        text = rundir.read_case_text(run_dir)
+        overrides = rundir.run_overrides(run_dir)
+        cols = rundir.read_timeseries(run_dir, allow_empty=True)
+    except rundir.RunDirError as e:
         raise CaseError("RUN_DIR", str(run_dir), f"is not a finished gimp_par run ({e})") from None
-    overrides = json.loads(info.get("provenance", {}).get("overrides", "[]"))
-    case = parse_case(text, str(run_dir / "case.toml"), overrides)
-    if not rows:
+    case = parse_case(text, str(rundir.case_path(run_dir)), overrides)
+    if not cols:
         raise CaseError("RUN_DIR", str(run_dir), "has an empty time series")
-    cols = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
     return case, cols
 
 

@@ -19,7 +19,6 @@ of log(difference to the reference) against log(h).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -27,13 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from gimp_par import rundir
 from gimp_par.case import parse_case
 from gimp_par.validate import (
     MM_FRONT,
     MM_HEIGHT,
     geometry_from_case,
     load_reference,
-    read_timeseries,
 )
 
 FRONT_T_MAX = 3.2  # T = t sqrt(n^2 g / a): the front reaches the far wall (Z = 4)
@@ -64,11 +63,10 @@ def compared_times(a: float, n2: float, g: float) -> tuple[np.ndarray, np.ndarra
 def load_run(run_dir: Path) -> tuple[RunCurves, tuple[np.ndarray, np.ndarray]]:
     """The run's curves at its own compared points, and those times (s)."""
     run_dir = Path(run_dir)
-    prov = json.loads((run_dir / "run.json").read_text()).get("provenance", {})
-    overrides = json.loads(prov.get("overrides", "[]"))
-    text = (run_dir / "case.toml").read_text()
+    overrides = rundir.run_overrides(run_dir)
+    text = rundir.read_case_text(run_dir)
     geo = geometry_from_case(text, overrides)
-    ts = read_timeseries(run_dir / "timeseries.csv")
+    ts = rundir.read_timeseries(run_dir)
     ft, ht = compared_times(geo.a, geo.n2, geo.g)
     if ts["time"][-1] < max(ft[-1], ht[-1]) * (1 - 1e-9):
         raise ValueError(f"{run_dir}: ends at t = {ts['time'][-1]:g} s, before the last "
@@ -146,7 +144,7 @@ def _plot(run_dirs: list[Path], png: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for d in run_dirs:
-        ts = read_timeseries(Path(d) / "timeseries.csv")
+        ts = rundir.read_timeseries(Path(d))
         m = ts["time"] <= 0.4
         axes[0].plot(ts["time"][m], ts["front"][m], lw=1, label=Path(d).name)
         axes[1].plot(ts["time"][m], ts["height"][m], lw=1, label=Path(d).name)

@@ -21,7 +21,6 @@ relative errors `mean |Z_sim - Z_ref| / Z_ref` over the compared points.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
@@ -30,6 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from gimp_par import rundir
 
 REFDATA = Path(__file__).resolve().parent / "refdata"
 GATE_SHIFT_T = 0.175
@@ -76,15 +77,6 @@ def geometry_from_case(case_text: str, overrides: list[str] | None = None) -> Ge
     return Geometry(a, hgt / a, float(data["tank"]["width"]), math.hypot(*grav))
 
 
-def read_timeseries(path: Path) -> dict[str, np.ndarray]:
-    """The run's time series, one array per column."""
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        raise ValueError(f"{path} has no rows")
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
-
-
 def front_errors(
     t: np.ndarray, front: np.ndarray, geo: Geometry, ref: np.ndarray, shift: float
 ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -119,17 +111,13 @@ def height_errors(
 
 def run_geometry(run_dir: Path) -> Geometry:
     """The geometry of a finished run, with the overrides it was run with."""
-    overrides: list[str] = []
-    run_json = run_dir / "run.json"
-    if run_json.is_file():
-        prov = json.loads(run_json.read_text()).get("provenance", {})
-        overrides = json.loads(prov.get("overrides", "[]"))
-    return geometry_from_case((run_dir / "case.toml").read_text(), overrides)
+    return geometry_from_case(rundir.read_case_text(run_dir),
+                              rundir.run_overrides(run_dir, missing_ok=True))
 
 
 def evaluate(run_dir: Path) -> dict[str, float]:
     """All error figures of a run (fractions, not percent)."""
-    ts = read_timeseries(run_dir / "timeseries.csv")
+    ts = rundir.read_timeseries(run_dir)
     geo = run_geometry(run_dir)
     t, front, height = ts["time"], ts["front"], ts["height"]
     mm_f, mm_h, ko = load_reference(MM_FRONT), load_reference(MM_HEIGHT), load_reference(KO_FRONT)
@@ -164,7 +152,7 @@ def _plots(run_dir: Path, report: Path, geo: Geometry) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ts = read_timeseries(run_dir / "timeseries.csv")
+    ts = rundir.read_timeseries(run_dir)
     t = ts["time"]
     T = t * math.sqrt(geo.n2 * geo.g / geo.a)
     tau = t * math.sqrt(geo.g / geo.a)
@@ -247,8 +235,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-plots", action="store_true")
     args = ap.parse_args(argv)
     run_dir = args.run_dir
-    if not (run_dir / "timeseries.csv").is_file():
-        print(f"gimp_par.validate: error: {run_dir}/timeseries.csv not found", file=sys.stderr)
+    try:
+        rundir.read_timeseries(run_dir)
+    except rundir.RunDirError as e:
+        print(f"gimp_par.validate: error: {e}", file=sys.stderr)
         return 2
     report = args.report or run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
