@@ -34,6 +34,12 @@ from pathlib import Path
 from typing import Any
 
 from gimp_par.errors import ArgError, RaisingArgumentParser, add_override_option
+from gimp_par.health import (
+    ENERGY_GROWTH_LIMIT,
+    energy_growth,
+    energy_growth_exceeds,
+    energy_scale,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 DAM_BREAK_CASE = ROOT / "cases" / "dam_break_cfl.toml"
@@ -43,7 +49,6 @@ PHASES = (
     "p2g", "assembly", "solve", "projection", "g2p", "sph", "ghosts", "update", "migration"
 )
 BENCH_END_TIME = 1.0e3  # s, time.end of the named cases: the step count ends the run
-BENCH_ENERGY_GROWTH = 0.05  # the simulation's own ENERGY_GROWTH_LIMIT
 
 
 CALIBRATION_ITERATIONS = 2_000_000
@@ -243,6 +248,7 @@ def run_benchmark(
         events = clock.since_reset()
         n1 = comm.allreduce(sim.parts.n, op=MPI.SUM)
         energy1, ke1 = _energies(sim)
+        scale = energy_scale(energy0, ke1)  # J/m
         local_phases = dict(sim.stepper.timers.seconds)
         extra = {k: local_phases.pop(k, 0.0) for k in ("health", "sort")}
         names = list(PHASES) + sorted(k for k in local_phases if k not in PHASES)
@@ -329,12 +335,13 @@ def run_benchmark(
             "energy": {
                 "start_j_per_m": energy0,
                 "end_j_per_m": energy1,
-                "growth": (energy1 - energy0) / max(abs(energy0), ke1, 1e-300),
-                # an inflow brings energy in: growth says nothing about stability there
-                "stable": None if sim.boundary.inflows else bool(
-                    energy1 - energy0 <= BENCH_ENERGY_GROWTH * max(abs(energy0), ke1, 1e-300)),
+                "growth": energy_growth(energy0, energy1, scale),
+                # an inflow brings energy in: growth says nothing about stability there;
+                # the energies are finite here (the health check stops a non-finite state)
+                "stable": None if sim.boundary.inflows else not energy_growth_exceeds(
+                    energy0, energy1, scale),
                 "note": "a run whose total energy KE + PE grows by more than "
-                f"{BENCH_ENERGY_GROWTH:.0%} of the energy scale is unstable: its times "
+                f"{ENERGY_GROWTH_LIMIT:.0%} of the energy scale is unstable: its times "
                 "are not those of the physical flow (not judged with an inflow: null)",
             },
             "rebalances": sim.rebalances,

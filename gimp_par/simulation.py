@@ -25,6 +25,14 @@ from gimp_par.boundary import Boundary
 from gimp_par.case import Case
 from gimp_par.errors import RunStopped, SimulationError
 from gimp_par.grid import N_STATE_FIELDS, Grid, ghost_width_for
+from gimp_par.health import (
+    ENERGY_GROWTH_LIMIT,
+    HEALTH_SLOTS,
+    HealthSlot,
+    energy_growth,
+    energy_growth_exceeds,
+    energy_scale,
+)
 from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
 from gimp_par.kernels.motion import fastest_speed
 from gimp_par.kernels.poisson import max_divergence
@@ -49,11 +57,6 @@ from gimp_par.step import (
 )
 
 WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
-# A run stops (reason energy_growth) when the total energy KE + PE rises above its initial
-# value by more than this fraction of the energy scale max(|E0|, largest KE so far): no
-# scene has an energy source yet, so growth means a numerical instability (measured: the
-# coarse dam break at CFL 3 gains 8.9%; every stable run loses energy).
-ENERGY_GROWTH_LIMIT = 0.05
 # Every ALIGN_STEPS steps the particles are sorted by cell and the pressure solver builds
 # its preconditioner from scratch; checkpoints are written only at these steps, so that a
 # restart begins exactly where the continuous run stands (no history elsewhere).
@@ -416,39 +419,41 @@ class Simulation:
         return dt
 
     def check_health(self, lost: int, bad: int, removed: int) -> None:
-        """One all-reduce per step: fastest particle and failure counters (collective)."""
-        p = self.parts
-        local = np.zeros(7)
+        """One all-reduce per step: fastest particle and failure counters, in the slots of
+        health.HealthSlot (collective)."""
+        p, slot = self.parts, HealthSlot
+        local = np.zeros(HEALTH_SLOTS)
         if p.n:
             vmax = fastest_speed(p.x, p.y, p.u, p.v, p.n)
             finite = math.isfinite(vmax)
-            local[0] = vmax if finite else 0.0
-            local[1] = 0.0 if finite else 1.0
+            local[slot.MAX_SPEED] = vmax if finite else 0.0
+            local[slot.NON_FINITE] = 0.0 if finite else 1.0
             pmax = float(p.p.max()) if self.physics.has_sph else 0.0
-            local[6] = pmax if math.isfinite(pmax) and pmax > 0.0 else 0.0
-        local[2] = lost
-        local[3] = bad
-        local[4] = self.stop_signal  # a signal seen on any rank stops every rank
+            local[slot.MAX_PRESSURE] = pmax if math.isfinite(pmax) and pmax > 0.0 else 0.0
+        local[slot.ESCAPED] = lost
+        local[slot.GHOST_WIDTH] = bad
+        local[slot.STOP_SIGNAL] = self.stop_signal  # a signal seen on any rank stops every rank
         if self.comm.rank == 0:  # rank 0's clock decides a wall-clock checkpoint
-            local[5] = 1.0 if time.perf_counter() >= self._next_wall_checkpoint else 0.0
-        glob = np.empty(7)
+            due = time.perf_counter() >= self._next_wall_checkpoint
+            local[slot.WALL_CHECKPOINT] = 1.0 if due else 0.0
+        glob = np.empty(HEALTH_SLOTS)
         self.comm.Allreduce(local, glob, op=MPI.MAX)
-        self.loop.max_speed = glob[0]
-        self.loop.max_pressure = glob[6]
-        self.stop_requested = glob[4] > 0
-        self.stop_signal = int(glob[4])
-        self.wall_checkpoint_due = glob[5] > 0
-        if glob[1] > 0:
+        self.loop.max_speed = glob[slot.MAX_SPEED]
+        self.loop.max_pressure = glob[slot.MAX_PRESSURE]
+        self.stop_requested = glob[slot.STOP_SIGNAL] > 0
+        self.stop_signal = int(glob[slot.STOP_SIGNAL])
+        self.wall_checkpoint_due = glob[slot.WALL_CHECKPOINT] > 0
+        if glob[slot.NON_FINITE] > 0:
             raise SimulationError(
                 "non_finite", f"non-finite particle state at step {self.loop.step}"
             )
-        if glob[2] > 0:
+        if glob[slot.ESCAPED] > 0:
             raise SimulationError(
                 "particles_escaped",
                 f"particles moved beyond the neighbouring subdomain in one step at step "
                 f"{self.loop.step}: reduce the time step or use fewer ranks",
             )
-        if glob[3] > 0:
+        if glob[slot.GHOST_WIDTH] > 0:
             raise SimulationError(
                 "ghost_width", f"a transfer reached beyond the ghost layer at step {self.loop.step}"
             )
@@ -643,14 +648,14 @@ class Simulation:
         if lp.energy0 is None:
             lp.energy0 = e
         lp.ke_max = max(lp.ke_max, float(row["kinetic_energy"]))
-        scale = max(abs(lp.energy0), lp.ke_max, 1e-300)
+        scale = energy_scale(lp.energy0, lp.ke_max)
         if self.boundary.inflows:
             return  # an inflow is an energy source (kinetic, potential and pressure work)
-        if e - lp.energy0 > ENERGY_GROWTH_LIMIT * scale:
+        if energy_growth_exceeds(lp.energy0, e, scale):
             raise SimulationError(
                 "energy_growth",
                 f"total energy {e:.6g} J/m rose above its initial {lp.energy0:.6g} J/m by "
-                f"{(e - lp.energy0) / scale:.1%} of the energy scale (limit "
+                f"{energy_growth(lp.energy0, e, scale):.1%} of the energy scale (limit "
                 f"{ENERGY_GROWTH_LIMIT:.0%}) at t = {lp.t:.6g} s: a numerical instability; "
                 "reduce time.cfl or time.dt",
             )

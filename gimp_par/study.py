@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from gimp_par.errors import EXIT_BAD_INPUT, CaseError
+from gimp_par.health import ENERGY_GROWTH_LIMIT, energy_growth_exceeds, energy_scale
 
 RESOLUTION = "resolution"
 """Sweep key for a/h: grid.cell_size = particles.spacing = a / value."""
@@ -91,11 +92,12 @@ class Thresholds:
 
     mass_spread: a finished run whose mean interior cell-mass spread (std/mean) exceeds
     this is "stable_clustered". energy_growth: a run fails with "energy_growth" when
-    E(t) - E(0) > energy_growth * max(|E(0)|, max_t KE) for E = KE + PE (J per unit depth).
+    E(t) - E(0) > energy_growth * max(|E(0)|, max_t KE) for E = KE + PE (J per unit depth);
+    its default is the simulation's own limit, health.ENERGY_GROWTH_LIMIT.
     """
 
     mass_spread: float = 0.2
-    energy_growth: float = 0.05
+    energy_growth: float = ENERGY_GROWTH_LIMIT
 
 
 @dataclass(frozen=True)
@@ -454,9 +456,11 @@ def classify(
         ok = np.isfinite(e)
         if not ok.all():
             return "failed", "non_finite"
-        scale = max(abs(float(e[0])), float(np.max(ke)))
-        growth = float(np.max(e - e[0]))
-        if not inflow and growth > thresholds.energy_growth * scale:
+        e0, e_max = float(e[0]), float(np.max(e))
+        # no floor: a run without any energy fails on any growth
+        scale = energy_scale(e0, float(np.max(ke)), floor=0.0)
+        growth = e_max - e0
+        if not inflow and energy_growth_exceeds(e0, e_max, scale, thresholds.energy_growth):
             return "failed", (
                 f"energy_growth: E - E0 = {growth:.3g} J/m > {thresholds.energy_growth:g} x "
                 f"{scale:.3g} J/m"
