@@ -31,7 +31,7 @@ import numpy as np
 from gimp_par import balance
 from gimp_par.errors import CaseError
 from gimp_par.grid import N_STATE_FIELDS
-from gimp_par.output import _on_root, _open_h5_for_writing, _write_slab
+from gimp_par.output import on_root, open_h5_for_writing, write_slab
 from gimp_par.particles import FLOAT_FIELDS, INT_FIELDS
 from gimp_par.pressure import SolveStats
 
@@ -104,7 +104,7 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
     comm: MPI.Comm = sim.comm
     p, g, lp = sim.parts, sim.grid, sim.loop
     d = Path(run_dir) / CHECKPOINT_DIR
-    _on_root(comm, lambda: d.mkdir(parents=True, exist_ok=True))
+    on_root(comm, lambda: d.mkdir(parents=True, exist_ok=True))
     final = d / checkpoint_name(lp.step)
     tmp = final.with_name(final.name + ".tmp")
     counts = comm.allgather(int(p.n))
@@ -139,7 +139,7 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
     dxpl = h5py.h5p.create(h5py.h5p.DATASET_XFER)
     if mpi:
         dxpl.set_dxpl_mpio(h5py.h5fd.MPIO_COLLECTIVE)
-    with _open_h5_for_writing(tmp, comm) as f:
+    with open_h5_for_writing(tmp, comm) as f:
         for k, v in attrs.items():
             f.attrs[k] = v
         f.create_dataset("rank_counts", data=np.asarray(counts, np.int64))
@@ -148,20 +148,20 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
             a = getattr(p, name)
             dset = pg.create_dataset(name, shape=(total,), dtype=a.dtype)
             if total > 0:
-                _write_slab(dset, (offset,), a, dxpl)
+                write_slab(dset, (offset,), a, dxpl)
         dset = f.create_dataset("pressure", shape=(ny, nx), dtype=np.float64)
-        _write_slab(dset, (j0, i0), block, dxpl)
+        write_slab(dset, (j0, i0), block, dxpl)
         # the last step's projected grid state: the light phase keeps its velocity
         on = g.owned_nodes
         dset = f.create_dataset("grid_state", shape=(ny + 1, nx + 1, N_STATE_FIELDS),
                                 dtype=np.float64)
-        _write_slab(dset, (on.j0, on.i0, 0), g.state_owned(),
+        write_slab(dset, (on.j0, on.i0, 0), g.state_owned(),
                     dxpl)
         band = sim.solver.band_state()
         if band is not None:  # the mass flags of the pressure band's last build
             oc = g.owned_cells
             dset = f.create_dataset("band_mass", shape=(ny, nx), dtype=np.uint8)
-            _write_slab(dset, (oc.j0, oc.i0), band, dxpl)
+            write_slab(dset, (oc.j0, oc.i0), band, dxpl)
 
     def publish() -> None:
         with open(tmp, "rb") as fh:
@@ -170,7 +170,7 @@ def write_checkpoint(sim: Simulation, run_dir: Path, output_state: dict[str, int
         for old in list_checkpoints(Path(run_dir))[: -max(1, keep)]:
             old.unlink()
 
-    _on_root(comm, publish)
+    on_root(comm, publish)
     return final
 
 

@@ -82,7 +82,7 @@ def _now_utc() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def _on_root(comm: Any, fn: Callable[[], _T]) -> _T:
+def on_root(comm: Any, fn: Callable[[], _T]) -> _T:
     """Run `fn` on rank 0 inside a collective call; broadcast its result or failure.
 
     Rank 0 re-raises the original exception; the other ranks raise a RuntimeError that
@@ -175,7 +175,9 @@ def prepare_run_dir(comm: Any, path: Path, overwrite: bool) -> Path:
     return Path(resolved)
 
 
-def _open_h5_for_writing(path: Path, comm: Any) -> h5py.File:
+def open_h5_for_writing(path: Path, comm: Any) -> h5py.File:
+    """`path` created (truncated) for writing by every rank of `comm` with the mpio driver
+    (collective); an h5py without MPI serves a single rank only."""
     if h5py.get_config().mpi:
         return h5py.File(path, "w", driver="mpio", comm=comm)
     if comm.size > 1:
@@ -186,7 +188,7 @@ def _open_h5_for_writing(path: Path, comm: Any) -> h5py.File:
     return h5py.File(path, "w")
 
 
-def _write_slab(
+def write_slab(
     dset: h5py.Dataset, start: tuple[int, ...], block: np.ndarray | None, dxpl: Any
 ) -> None:
     """Write `block` at `start` into `dset`; `block=None` takes part with an empty selection."""
@@ -399,7 +401,7 @@ class RunOutput:
             self._write_run_json(d)
             return str(d), case_text, prov_json
 
-        d, self.case_text, self.provenance_json = _on_root(comm, start)
+        d, self.case_text, self.provenance_json = on_root(comm, start)
         self.run_dir = Path(d)
 
     def _resume(self, d: Path, case_text: str, provenance: dict[str, Any],
@@ -497,7 +499,7 @@ class RunOutput:
         dxpl = h5py.h5p.create(h5py.h5p.DATASET_XFER)
         if mpi:
             dxpl.set_dxpl_mpio(h5py.h5fd.MPIO_COLLECTIVE)
-        with _open_h5_for_writing(tmp, comm) as f:
+        with open_h5_for_writing(tmp, comm) as f:
             f.attrs["time"] = np.float64(meta["time"])
             f.attrs["step"] = np.int64(meta["step"])
             f.attrs["index"] = np.int64(index)
@@ -512,12 +514,12 @@ class RunOutput:
             for key, dtype in pfields:
                 dset = pg.create_dataset(key, shape=(total,), dtype=dtype)
                 if total > 0:
-                    _write_slab(dset, (offset,), parr[key], dxpl)
+                    write_slab(dset, (offset,), parr[key], dxpl)
             gg = f.create_group("grid")
             for name, gshape, dtype in gfields:
                 dset = gg.create_dataset(name, shape=gshape, dtype=dtype)
                 block, start = blocks[name]
-                _write_slab(dset, start, block, dxpl)
+                write_slab(dset, start, block, dxpl)
 
         record = {
             "index": int(index),
@@ -539,7 +541,7 @@ class RunOutput:
             self._run_info["n_snapshots"] = len(self._snapshots)
             _atomic_write_text(self.xdmf_path, self.xdmf_text())
 
-        _on_root(comm, publish)
+        on_root(comm, publish)
         return final
 
     def xdmf_text(self) -> str:
