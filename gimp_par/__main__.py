@@ -76,9 +76,9 @@ def _record_abort(rank: int, exc: BaseException) -> None:
         pass
 
 
-def _install_abort_hook() -> None:
+def install_abort_hook() -> None:
     """An uncaught exception on any rank prints it with the rank, records it in run.json
-    and aborts every rank."""
+    (once main knows the run directory) and aborts every rank. Also gimp_par.bench's."""
 
     def hook(exc_type, exc, tb) -> None:  # type: ignore[no-untyped-def]
         from mpi4py import MPI
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
     comm = MPI.COMM_WORLD
     rank = comm.Get_rank()
-    _install_abort_hook()
+    install_abort_hook()
 
     def fail(msg: str, code: int) -> int:
         if rank == 0:

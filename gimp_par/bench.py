@@ -538,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from gimp_par.__main__ import _install_abort_hook
+    from gimp_par.__main__ import install_abort_hook
 
-    _install_abort_hook()  # an exception on one rank aborts the whole job, nothing hangs
+    install_abort_hook()  # an exception on one rank aborts the whole job, nothing hangs
     sys.exit(main())
