@@ -461,9 +461,7 @@ def _init_petsc(petsc_args: list[str]) -> set[str]:
     opts = PETSc.Options()
     # forget the defaults an earlier Simulation pushed, as in a fresh process: otherwise
     # the next push_options() would delete a command-line value of the same name
-    for name in pressure._pushed:
-        opts.delValue(name)
-    pressure._pushed.clear()
+    pressure.pop_options()
     before = set(opts.getAll())
     if petsc_args:
         opts.insertString(" ".join(petsc_args))

@@ -67,8 +67,13 @@ class SolveStats:
     rebuilt: bool = False  # the band (and its block and preconditioner) was rebuilt
 
 
+# What push_options did, for the next push (and pop_options) to undo: the option names
+# (with the prefix) it set, and the names (without it) the case or command line set. They
+# outlive any one solver: the options stay in PETSc's process-wide database for the whole
+# run: each KSP the solver creates (at a band rebuild, the fallback) reads them then,
+# and the direct solver reads them and user_options() at each build.
 _pushed: set[str] = set()
-_user: set[str] = set()  # option names (without the prefix) the case or command line set
+_user: set[str] = set()
 # The direct solve's memory on every rank (its block is replicated): 12 bytes per
 # nonzero of the Cholesky factor (value and 32-bit column index) and about 200 bytes per
 # unknown (the replicated pattern and values, the gathered right-hand sides, the
@@ -158,11 +163,9 @@ def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg"
     Options given on the command line win over the case file, which wins over the
     solver's set. Options this function pushed for an earlier case are replaced.
     """
+    pop_options()
     opts = PETSc.Options()
-    for name in _pushed:
-        opts.delValue(name)
     from_cli = {n for n in opts.getAll() if n.startswith(PREFIX)}
-    _pushed.clear()
     _user.clear()
     _user.update(n[len(PREFIX):] for n in from_cli)
     _user.update(k for k, _ in case_options)
@@ -173,6 +176,16 @@ def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg"
         if name not in from_cli:
             opts.setValue(name, value)
             _pushed.add(name)
+
+
+def pop_options() -> None:
+    """Delete the options the last push_options put in PETSc's database (the solver's set
+    and the case's, never a command-line value), leaving it as a fresh process has it; a
+    later push_options then sees only the command line's. user_options() is unchanged."""
+    opts = PETSc.Options()
+    for name in _pushed:
+        opts.delValue(name)
+    _pushed.clear()
 
 
 class PressureSolver:
