@@ -54,7 +54,7 @@ BENCH_END_TIME = 1.0e3  # s, time.end of the named cases: the step count ends th
 CALIBRATION_ITERATIONS = 2_000_000
 
 
-def _calibration_loop(n: int) -> float:
+def calibration_loop(n: int) -> float:
     """A fixed scalar loop (sqrt, max, products: the SPH kernels' arithmetic) whose time
     compares machines; returns its sum so that nothing is optimised away."""
     total = 0.0
@@ -86,7 +86,7 @@ def machine_info(reps: int = 5) -> dict[str, Any]:
                 break
     except OSError:
         pass
-    loop = numba.njit(cache=True)(_calibration_loop)
+    loop = numba.njit(cache=True)(calibration_loop)
     loop(10)
     best = math.inf
     for _ in range(reps):
@@ -99,7 +99,7 @@ def machine_info(reps: int = 5) -> dict[str, Any]:
         "logical_cpus": os.cpu_count(),
         "calibration_ms": 1e3 * best,
         "calibration_note": f"best of {reps} runs of a fixed scalar numba loop of "
-        f"{CALIBRATION_ITERATIONS} iterations (gimp_par.bench._calibration_loop), one per "
+        f"{CALIBRATION_ITERATIONS} iterations (gimp_par.bench.calibration_loop), one per "
         "rank at once, the maximum over ranks",
     }
 
