@@ -24,10 +24,20 @@ class CaseError(ValueError):
         super().__init__(f"{key} = {value!r}: {allowed}")
 
 
+# The reasons a run stops with SimulationError: the first word of its message, which
+# run.json records and the study classifies (gimp_par.study)
+SIMULATION_FAILURES = ("non_finite", "particles_escaped", "ksp_diverged", "dt_too_small",
+                       "ghost_width", "energy_growth", "direct_solve_too_big", "output_failed")
+
+
 class SimulationError(RuntimeError):
-    """The run cannot go on (non-finite values, particles escaping, solver divergence)."""
+    """The run cannot go on (non-finite values, particles escaping, solver divergence);
+    `reason` is one of SIMULATION_FAILURES."""
 
     def __init__(self, reason: str, message: str) -> None:
+        if reason not in SIMULATION_FAILURES:
+            raise ValueError(f"SimulationError reason {reason!r} is not one of "
+                             f"{SIMULATION_FAILURES}")
         self.reason = reason
         super().__init__(f"{reason}: {message}")
 

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from gimp_par.errors import EXIT_BAD_INPUT, CaseError
+from gimp_par.errors import EXIT_BAD_INPUT, SIMULATION_FAILURES, CaseError
 from gimp_par.health import ENERGY_GROWTH_LIMIT, energy_growth_exceeds, energy_scale
 
 RESOLUTION = "resolution"
@@ -48,7 +48,7 @@ RESOLUTION = "resolution"
 
 STUDY_KEYS = ("name", "description", "base", "ranks", "timeout_s", "fixed", "sweep", "thresholds")
 RESOLUTION_CONFLICTS = ("grid.cell_size", "particles.spacing")
-SIM_FAILURES = ("non_finite", "particles_escaped", "ksp_diverged", "dt_too_small", "ghost_width")
+SIM_FAILURES = SIMULATION_FAILURES  # the reasons a failed run.json's message starts with
 OUTCOMES = ("stable", "stable_clustered", "failed", "timeout")
 OUTCOME_COLOURS = {
     "stable": "#2ca02c",

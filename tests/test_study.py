@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from gimp_par.case import load_case
-from gimp_par.errors import CaseError
+from gimp_par.errors import CaseError, SimulationError
 from gimp_par.study import (
     OUTCOMES,
     SIM_FAILURES,
@@ -70,6 +70,15 @@ def test_timeout() -> None:
 def test_simulation_failures_give_their_reason(token: str) -> None:
     rj = {"status": "failed", "message": f"{token}: something at step 12", "exit_code": 3}
     assert classify(rj, CONSERVATIVE, Thresholds()) == ("failed", token)
+
+
+def test_a_simulation_error_names_a_known_reason() -> None:
+    """The study's reasons and the simulation's are one list (errors.SIMULATION_FAILURES):
+    a run stopped for energy growth is classified as such, not as "error"."""
+    assert "energy_growth" in SIM_FAILURES
+    assert SimulationError("energy_growth", "x").reason == "energy_growth"
+    with pytest.raises(ValueError, match="not one of"):
+        SimulationError("bogus", "x")
 
 
 def test_other_exits() -> None:
