@@ -11,6 +11,8 @@ exits 0 when every figure is within its tolerance, 1 when one is not, 2 on bad i
 - standing_wave: the period of the surface elevation at the left wall (mean spacing of
   its zero crossings, x 2) against linear theory `omega^2 = g k tanh(k d)`, `k = 2 pi /
   wavelength` of the first block's wavy top, `d` its mean depth (y1). Tolerance 3%.
+  Reported, not gated: the damping rate of the oscillation of the probe nearest the
+  floor (oscillation_decay; the linear wave is inviscid, so it is the method's own).
 - free_fall: the centre of mass `y_c = PE / (M g)` against `y_c(0) - g t^2 / 2` while
   the block's lowest particle is (analytically) more than one cell above the floor: the
   largest error over that window relative to the distance fallen at its end, at most 1%.
@@ -101,9 +103,46 @@ def standing_wave(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
                         "of the surface elevation")
     period = 2.0 * float(np.mean(np.diff(crossings)))
     err = abs(period - period_theory) / period_theory
+    rate, extrema = math.nan, 0
+    if case.probes:
+        probe = min(case.probes, key=lambda q: q.y)
+        rate, extrema = oscillation_decay(ts["time"], ts[f"p_{probe.name}"])
     return {"period_s": period, "period_theory_s": period_theory, "crossings": int(crossings.size),
-            "amplitude_m": b.amplitude, "kd": k * d,
+            "amplitude_m": b.amplitude, "kd": k * d, "damping_rate_per_s": rate,
+            "amplitude_ratio_per_period": math.exp(-rate * period_theory),
+            "damping_extrema": extrema,
             "figures": {"period_error": (err, STANDING_WAVE_TOLERANCE)}}
+
+
+def oscillation_decay(t: np.ndarray, signal: np.ndarray, t_start: float = 0.05
+                      ) -> tuple[float, int]:
+    """The decay rate gamma (1/s) of an oscillating signal after t_start (s): minus the
+    least-squares slope of log(amplitude) against time, each amplitude half the
+    difference of two successive extrema (so a slowly drifting mean drops out), the
+    extrema being the signal's largest deviation from its linear trend between successive
+    zero crossings of that deviation. Also returns how many amplitudes it used (nan if
+    fewer than 3). For the standing wave the signal is the pressure of the probe nearest
+    the floor, an integral of the whole column above it: the wall elevation, read from the
+    particles of one cell column, scatters by a particle spacing."""
+    m = t > t_start
+    tm, sm = t[m], signal[m]
+    if tm.size < 4:
+        return math.nan, 0
+    dev = sm - np.polyval(np.polyfit(tm, sm, 1), tm)
+    crossings = zero_crossings(tm, dev)
+    times, values = [], []
+    for a, b in zip(crossings[:-1], crossings[1:], strict=True):
+        w = (tm > a) & (tm < b)
+        if w.any():
+            k = int(np.argmax(np.abs(dev[w])))
+            times.append(tm[w][k])
+            values.append(sm[w][k])
+    tk, vk = np.array(times), np.array(values)
+    amp = 0.5 * np.abs(np.diff(vk))
+    if amp.size < 3 or amp.min() <= 0.0:
+        return math.nan, int(amp.size)
+    slope = np.polyfit(0.5 * (tk[1:] + tk[:-1]), np.log(amp), 1)[0]
+    return -float(slope), int(amp.size)
 
 
 def free_fall(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:

@@ -57,6 +57,18 @@ def test_standing_wave_period_against_linear_theory(comm: MPI.Comm) -> None:
     assert errors[0.0025] < errors[0.005]
 
 
+def test_oscillation_decay_recovers_a_known_rate() -> None:
+    """The standing wave's damping figure (checks.oscillation_decay) on a synthetic
+    signal: a decaying cosine on a drifting mean, sampled as the time series is
+    (every 5 ms), gives its rate to 2%; an undamped one gives about 0."""
+    t = np.arange(0.0, 3.2, 0.005)
+    for gamma, bound in ((0.5, 0.01), (0.0, 0.005)):
+        p = 970.0 + 0.3 * t + 19.5 * np.exp(-gamma * t) * np.cos(2 * np.pi * t / 0.5288)
+        rate, extrema = checks.oscillation_decay(t, p)
+        assert extrema >= 10
+        assert abs(rate - gamma) <= bound, rate
+
+
 def test_free_fall_centre_of_mass(comm: MPI.Comm) -> None:
     sim, rows = run_case(comm, "cases/free_fall.toml", ["time.end=0.2"])
     res = checks.free_fall(sim.case, series(rows))
