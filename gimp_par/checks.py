@@ -57,7 +57,7 @@ import numpy as np
 from gimp_par import rundir
 from gimp_par.case import Case, CaseError, parse_case
 
-STANDING_WAVE_TOLERANCE = 0.03  # at 40 cells of depth (first order in h: 3.5% at 20, 2.0% at 40)
+STANDING_WAVE_TOLERANCE = 0.03  # at 40 cells of depth (measured 3.1% at 20, 2.1% at 40)
 FREE_FALL_TOLERANCE = 0.01
 HYDROSTATIC_TOLERANCE = 0.01
 FILLING_RISE_TOLERANCE = 0.10  # measured 4.7% at 2 x 2 per cell, h = 5 mm
