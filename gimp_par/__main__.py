@@ -238,9 +238,11 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(e), EXIT_BAD_INPUT)
 
     from gimp_par.output import TIMING_FILE, RunOutput, prepare_run_dir
+    from gimp_par.pressure_solvers import AUTO, GAMG, solver_kind
     from gimp_par.simulation import Simulation, log, run_dir_default
 
-    if case.pressure.solver == "direct" and case.method.pressure_band == 0:
+    if (case.pressure.solver != AUTO and solver_kind(case.pressure.solver).replicated
+            and case.method.pressure_band == 0):
         # the whole tank in one replicated block: refused before anything is allocated
         from gimp_par.memory import rank_memory_bytes
         from gimp_par.pressure import direct_solve_too_big
@@ -248,9 +250,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             why = direct_solve_too_big(case.nx_cells * case.ny_cells,
                                        rank_memory_bytes(comm),
-                                       advice='use "gamg", or a pressure band')
+                                       advice=f'use "{GAMG.name}", or a pressure band')
             if why is not None:
-                raise CaseError("pressure.solver", "direct", why)
+                raise CaseError("pressure.solver", case.pressure.solver, why)
         except CaseError as e:
             return fail(str(e), EXIT_BAD_INPUT)
     if restart_meta is None:

@@ -40,6 +40,7 @@ from gimp_par.health import (
     energy_growth_exceeds,
     energy_scale,
 )
+from gimp_par.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 
 ROOT = Path(__file__).resolve().parent.parent
 DAM_BREAK_CASE = ROOT / "cases" / "dam_break_cfl.toml"
@@ -311,8 +312,8 @@ def run_benchmark(
                 "ksp_setup_event": per(kspsetup_s),
                 "ksp_solve_event": per(kspsolve_s),
                 "ksp_solve_minus_setup": per(ksp_its_s),
-                "note": "pc_setup = PETSc PCSetUp event (GAMG set-up, or the factorisation of"
-                " pressure.solver = direct); ksp_solve_minus_setup"
+                "note": f"pc_setup = PETSc PCSetUp event ({GAMG.setup}, or the {DIRECT.setup} of"
+                f" pressure.solver = {DIRECT.name}); ksp_solve_minus_setup"
                 " = the 'solve' phase minus PCSetUp on each rank; events are max over ranks",
             },
             "ksp_iterations": {
@@ -382,7 +383,7 @@ def format_table(r: dict[str, Any]) -> str:
     lines += [row(k, v) for k, v in r["phases"].items()]
     lines.append(row("total (phases)", r["phases_total"]))
     sp = r["solve_split"]
-    setup = "GAMG set-up" if r.get("pressure_solver", "gamg") == "gamg" else "factorisation"
+    setup = solver_kind(r.get("pressure_solver", DEFAULT)).setup
     lines.append(row(f"  solve: {setup}", sp["pc_setup"]))
     lines.append(row("  solve: KSP iterations", sp["ksp_solve_minus_setup"]))
     lines.append(row("health all-reduce", r["other"]["health_allreduce"]))

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from gimp_par.errors import EXIT_BAD_INPUT, CaseError
+from gimp_par.pressure_solvers import AUTO, CHOICES, DIRECT, GAMG, SOLVERS
 
 # --------------------------------------------------------------------------------------
 # Presets: measured speed/accuracy trade-offs (docs/study.md)
@@ -270,11 +271,12 @@ class Probe:
 
 @dataclass(frozen=True, slots=True)
 class PressureSpec:
-    """The pressure KSP: its default option set (`solver`, a key of PRESSURE_SOLVERS) and
-    the case's PETSc options `(name, value)` on top, without dash and prefix."""
+    """The pressure KSP: its default option set (`solver`, a key of
+    pressure_solvers.SOLVERS) and the case's PETSc options `(name, value)` on top, without
+    dash and prefix."""
 
     petsc_options: tuple[tuple[str, str], ...]
-    solver: str = "auto"  # a key of PRESSURE_SOLVERS once the run has chosen
+    solver: str = AUTO  # a key of pressure_solvers.SOLVERS once the run has chosen
 
 
 @dataclass(frozen=True, slots=True)
@@ -555,31 +557,6 @@ WALL_TYPES = ("free-slip", "no-slip", "open")
 SIDES = ("left", "right", "bottom", "top")
 NAME_PATTERN = r"[A-Za-z0-9_.-]+"
 IDENT_PATTERN = r"[A-Za-z0-9_]+"
-# GAMG's levels smoothed by one local symmetric SOR sweep (Richardson), not by PETSc's
-# default Chebyshev/Jacobi: no eigenvalue estimate per set-up, which halves the set-up;
-# measured solve per step -29% (a/h 80, 4 x 4 per cell), -20% (a/h 160), -18% (the
-# paper's case on 2 ranks) at the same tolerance (docs/performance.md)
-PETSC_DEFAULTS = (("ksp_type", "cg"), ("pc_type", "gamg"), ("ksp_rtol", "1e-8"),
-                  ("mg_levels_ksp_type", "richardson"), ("mg_levels_pc_type", "sor"),
-                  ("mg_levels_ksp_max_it", "1"))
-# `pressure.solver = "direct"`: a sparse Cholesky factorisation of the whole system,
-# gathered on every rank (pressure.py: two all-gathers per step) with its rows in the
-# order of nested dissection or quotient minimum degree, whichever fills the factor
-# less (counted from the pattern at each build), applied once by Richardson;
-# the true residual is still checked against ksp_rtol (a second application if needed,
-# else the fallback). From a zero initial guess: the last step's pressure
-# buys nothing here, and at a density contrast of 1e8 its residual can exceed the
-# divergence tolerance (1e5 |b|) on a third of the steps (tests/test_extremes.py). Its
-# set-up grows like n^1.5, so it pays only below about 10^4 unknowns (the band of the
-# paper's case: 1.7 against 2.7 ms per step on 2 ranks; the whole 160 x 160 tank: 16.8
-# against 10.5 ms; docs/performance.md)
-PETSC_DIRECT = (("ksp_type", "richardson"), ("ksp_max_it", "2"),
-                ("ksp_norm_type", "unpreconditioned"), ("ksp_rtol", "1e-8"),
-                ("ksp_initial_guess_nonzero", "false"),
-                ("pc_type", "cholesky"))
-PRESSURE_SOLVERS = {"gamg": PETSC_DEFAULTS, "direct": PETSC_DIRECT}
-# what `pressure.solver` may say: a solver, or "auto" (the run picks one: pressure.py)
-SOLVER_CHOICES = ("auto", *PRESSURE_SOLVERS)
 PETSC_PREFIX = "pressure_"
 
 
@@ -839,17 +816,17 @@ SCHEMA: tuple[Table, ...] = (
             check=interval(0.0, 1000.0)),
     )),
     Table("pressure", "The pressure solve (KSP with options prefix `pressure_`).", (
-        Key("solver", STR, "auto", "The KSP's default options: \"auto\" = the run picks "
+        Key("solver", STR, AUTO, "The KSP's default options: \"auto\" = the run picks "
             "\"direct\" where it is measured faster (an open tank, at most AUTO_DIRECT_MAX_"
             "UNKNOWNS = 10^4 unknowns at the start (every cell, or the band's), at most "
             "AUTO_DIRECT_MAX_RANKS = 4 ranks, a factor that fits, and no preconditioner "
             "option in `petsc_options`), else \"gamg\", and prints what it picked and why "
             "(gimp_par/pressure.py, docs/performance.md); \"gamg\" = CG + GAMG ("
-            + ", ".join(f"{k}={v}" for k, v in PETSC_DEFAULTS) + "), for any size; "
+            + ", ".join(f"{k}={v}" for k, v in GAMG.options) + "), for any size; "
             "\"direct\" = a sparse Cholesky factorisation of the whole system on every "
             "rank (assembled there from one all-gather of the ranks' rows), applied once, "
             "its residual checked (" + ", ".join(
-                f"{k}={v}" for k, v in PETSC_DIRECT) + "; the rows are put in the order of nd "
+                f"{k}={v}" for k, v in DIRECT.options) + "; the rows are put in the order of nd "
             "or qmd, whichever fills the factor less, unless the options name an ordering "
             "(pc_factor_mat_ordering_type)), faster below "
             "about 10^4 "
@@ -858,13 +835,13 @@ SCHEMA: tuple[Table, ...] = (
             "or an outflow, and stops (exit 2 before the run without a band, at a band "
             "build with one) where its replicated factor would need more than half of the "
             "memory each rank has (gimp_par/memory.py). `petsc_options` override either.",
-            check=one_of(*SOLVER_CHOICES)),
+            check=one_of(*CHOICES)),
     )),
     Table("pressure.petsc_options",
           "PETSc options for the pressure KSP, e.g. `ksp_rtol = 1e-10`: names without "
           "the leading dash and without the `pressure_` prefix; values become strings "
           "(booleans \"true\"/\"false\"). Default none; they go on top of the option set of "
-          "`pressure.solver` (PRESSURE_SOLVERS in gimp_par/case.py). The solver sets them "
+          "`pressure.solver` (gimp_par/pressure_solvers.py). The solver sets them "
           "under the "
           "prefix, so command-line options such as `-pressure_ksp_monitor` also apply.",
           entry=Key("<name>", OPTION, REQUIRED, "PETSc option value.",
@@ -1170,10 +1147,9 @@ def _build(values: dict[str, Any], source: str, text: str,
         raise CaseError("method.pressure_band", band, "needs an open side or an outflow "
                         "(the held cells take the light phase's pressure, which a closed "
                         "tank does not fix); use 0 in a closed tank")
-    if closed and v["pressure.solver"] == "direct":
-        raise CaseError("pressure.solver", "direct", "needs an open side or an outflow (a "
-                        "closed tank's pressure matrix is singular, constant pressures "
-                        "being its null space, and has no Cholesky factor); use \"gamg\"")
+    solver = str(v["pressure.solver"])
+    if closed and solver != AUTO and SOLVERS[solver].closed_tank:
+        raise CaseError("pressure.solver", solver, SOLVERS[solver].closed_tank)
 
     probes: list[Probe] = []
     for name, (px, py) in v["probes"]:
@@ -1211,7 +1187,7 @@ def _build(values: dict[str, Any], source: str, text: str,
                           int(v["output.checkpoints_kept"])),
         probes=tuple(probes),
         obstacles=tuple(obstacles),
-        pressure=PressureSpec(options, str(v["pressure.solver"])),
+        pressure=PressureSpec(options, solver),
         ports=tuple(ports),
         parallel=ParallelSpec(str(v["parallel.load_balance"]),
                               float(v["parallel.particle_cost"])),

@@ -41,12 +41,13 @@ from petsc4py import PETSc
 from gimp_par import balance
 from gimp_par.band import PressureBand
 from gimp_par.boundary import is_closed
-from gimp_par.case import PETSC_PREFIX, PRESSURE_SOLVERS, Case
+from gimp_par.case import PETSC_PREFIX, Case
 from gimp_par.errors import SimulationError
 from gimp_par.grid import Box, Grid
 from gimp_par.kernels import fill as kfill
 from gimp_par.kernels import poisson
 from gimp_par.memory import MIB, rank_memory_bytes
+from gimp_par.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 
 # the face fields the assembly reads (moved to the solve's split when it differs)
 ASSEMBLY_FIELDS = (poisson.FA_RHO_U, poisson.FA_USTAR, poisson.FA_RHO_V, poisson.FA_VSTAR)
@@ -96,7 +97,7 @@ def direct_solve_bytes(unknowns: int, factor_nonzeros: int | None = None) -> int
 
 
 def direct_solve_too_big(unknowns: int, rank_bytes: int, factor_nonzeros: int | None = None,
-                         advice: str = 'use "gamg"') -> str | None:
+                         advice: str = f'use "{GAMG.name}"') -> str | None:
     """Why the direct solve of `unknowns` rows cannot fit in `rank_bytes` per rank, or None."""
     need = direct_solve_bytes(unknowns, factor_nonzeros)
     if need <= DIRECT_MEMORY_SHARE * rank_bytes:
@@ -119,17 +120,18 @@ AUTO_DIRECT_MAX_RANKS = 4
 
 
 def choose_solver(case: Case, grid: Grid, x: np.ndarray, y: np.ndarray) -> tuple[str, str]:
-    """The solver `pressure.solver = "auto"` runs ("direct" or "gamg") and why, from the
+    """The solver `pressure.solver = "auto"` runs (DIRECT's or GAMG's name) and why, from the
     tank, the unknowns at the start (every cell, or the band's cells near the particles
     at (x, y), m), the rank count and the memory (the same on every rank). Collective."""
     comm, size = grid.comm, grid.comm.Get_size()
     d = case.method.pressure_band
-    if is_closed(grid.bkind, grid.nxc, grid.nyc):
-        return "gamg", "a closed tank: the direct solve needs an open side"
+    gamg, direct = GAMG.name, DIRECT.name
+    if DIRECT.closed_tank and is_closed(grid.bkind, grid.nxc, grid.nyc):
+        return gamg, "a closed tank: the direct solve needs an open side"
     if size > AUTO_DIRECT_MAX_RANKS:
-        return "gamg", f"{size} ranks > {AUTO_DIRECT_MAX_RANKS}"
+        return gamg, f"{size} ranks > {AUTO_DIRECT_MAX_RANKS}"
     if any(k.startswith(("pc_", "mg_")) for k, _ in case.pressure.petsc_options):
-        return "gamg", "petsc_options set the preconditioner"
+        return gamg, "petsc_options set the preconditioner"
     if d:
         band = PressureBand(grid, d)
         unknowns = comm.allreduce(int(band.active_cells_near(x, y)[0].size))
@@ -139,10 +141,10 @@ def choose_solver(case: Case, grid: Grid, x: np.ndarray, y: np.ndarray) -> tuple
         unknowns = grid.nxc * grid.nyc
         what = f"{unknowns} unknowns"
     if unknowns > AUTO_DIRECT_MAX_UNKNOWNS:
-        return "gamg", f"{what} > {AUTO_DIRECT_MAX_UNKNOWNS}"
+        return gamg, f"{what} > {AUTO_DIRECT_MAX_UNKNOWNS}"
     if direct_solve_too_big(unknowns, rank_memory_bytes(comm)) is not None:
-        return "gamg", f"{what}: the direct solve's factor would not fit in memory"
-    return "direct", f"{what} <= {AUTO_DIRECT_MAX_UNKNOWNS}, {size} rank(s)"
+        return gamg, f"{what}: the direct solve's factor would not fit in memory"
+    return direct, f"{what} <= {AUTO_DIRECT_MAX_UNKNOWNS}, {size} rank(s)"
 
 
 # the direct solver's candidate fill-reducing orderings, and the option that names one
@@ -156,8 +158,8 @@ def user_options() -> set[str]:
     return set(_user)
 
 
-def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg") -> None:
-    """Put the option set of `solver` (a key of PRESSURE_SOLVERS) and the case's options
+def push_options(case_options: tuple[tuple[str, str], ...], solver: str = DEFAULT) -> None:
+    """Put the option set of `solver` (a key of pressure_solvers.SOLVERS) and the case's options
     under the `pressure_` prefix.
 
     Options given on the command line win over the case file, which wins over the
@@ -169,7 +171,7 @@ def push_options(case_options: tuple[tuple[str, str], ...], solver: str = "gamg"
     _user.clear()
     _user.update(n[len(PREFIX):] for n in from_cli)
     _user.update(k for k, _ in case_options)
-    merged = dict(PRESSURE_SOLVERS[solver])
+    merged = dict(solver_kind(solver).options)
     merged.update(dict(case_options))
     for key, value in merged.items():
         name = PREFIX + key
@@ -198,13 +200,13 @@ class PressureSolver:
 
     def __init__(self, grid: Grid, rho0: float, even_split: bool = True, band: int = 0,
                  light: tuple[float, float, float, float] | None = None,
-                 solver: str = "gamg") -> None:
+                 solver: str = DEFAULT) -> None:
         self.grid = grid
         self.rho0 = rho0
         # the solve's rows: the band's block, or with the direct solver every cell as one
         # block; under the direct solver the block is replicated: every rank factors all
         # of it itself (as PCREDUNDANT would), from one all-gather of the ranks' values
-        self.replicated = solver == "direct"
+        self.replicated = solver_kind(solver).replicated
         # what each rank may hold, for the direct solve's check at each build (collective)
         self._rank_bytes = rank_memory_bytes(grid.comm) if self.replicated else 0
         self.blocked = bool(band) or self.replicated

@@ -47,6 +47,7 @@ from gimp_par.particles import (
     seeded_id_count,
 )
 from gimp_par.pressure import PressureSolver, SolveStats, choose_solver, push_options
+from gimp_par.pressure_solvers import AUTO, solver_kind
 from gimp_par.step import (
     Physics,
     Stepper,
@@ -123,12 +124,12 @@ class Simulation:
         # pressure.solver = "auto": the run's case names the solver it picked (the same on
         # every rank, and again on a restart: it sees the seeded particles)
         self.solver_choice = ""
-        if case.pressure.solver == "auto":
+        if case.pressure.solver == AUTO:
             name, why = choose_solver(case, self.grid, self.parts.x, self.parts.y)
             case = dataclasses.replace(
                 case, pressure=dataclasses.replace(case.pressure, solver=name))
             self.case = case
-            self.solver_choice = f'pressure.solver = "auto" picked "{name}": {why}'
+            self.solver_choice = f'pressure.solver = "{AUTO}" picked "{name}": {why}'
         push_options(case.pressure.petsc_options, case.pressure.solver)
         rho0 = case.fluid.density
         self.physics = Physics(
@@ -268,7 +269,7 @@ class Simulation:
     def modelled_terms(self) -> tuple[list[str], list[str]]:
         """What this run computes and what it leaves out (printed at start)."""
         c, ph = self.case, self.physics
-        solve = {"gamg": "CG+GAMG", "direct": "sparse Cholesky"}[c.pressure.solver]
+        solve = solver_kind(c.pressure.solver).label
         if c.method.pressure_band:
             solve += f", band of {c.method.pressure_band} cells"
         blend = {"rate": "per unit time", "paper": "per step"}[c.method.scheme]

@@ -13,7 +13,6 @@ from pathlib import Path
 import pytest
 
 from gimp_par.case import (
-    PETSC_DEFAULTS,
     PRESETS,
     Block,
     Case,
@@ -24,6 +23,7 @@ from gimp_par.case import (
     schema_markdown,
 )
 from gimp_par.errors import CaseError
+from gimp_par.pressure_solvers import GAMG
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "cases"
@@ -142,7 +142,7 @@ def test_defaults():
     assert c.output.timeseries_interval == 0.5 / 200
     assert c.output.particles and c.output.grid and c.output.progress_interval == 5.0
     assert c.probes == () and c.pressure.petsc_options == ()
-    assert PETSC_DEFAULTS[0] == ("ksp_type", "cg")
+    assert GAMG.options[0] == ("ksp_type", "cg")
 
 
 def test_default_name_is_the_file_stem(tmp_path):

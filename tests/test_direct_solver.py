@@ -11,11 +11,12 @@ import pytest
 from helpers import ROOT, advance, factor_nonzeros, gather_cells, light_phase
 from mpi4py import MPI
 
-from gimp_par.case import PRESSURE_SOLVERS, load_case
+from gimp_par.case import load_case
 from gimp_par.errors import CaseError, SimulationError
 from gimp_par.grid import N_STATE_FIELDS
 from gimp_par.memory import MEMORY_ENV
 from gimp_par.pressure import PressureSolver, direct_solve_bytes, push_options
+from gimp_par.pressure_solvers import SOLVERS
 from gimp_par.simulation import Simulation
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s
@@ -71,7 +72,7 @@ def test_solver_key() -> None:
     path = ROOT / "cases/dam_break_fast.toml"
     assert load_case(path).pressure.solver == "auto"
     assert load_case(path, ["pressure.solver=direct"]).pressure.solver == "direct"
-    assert set(PRESSURE_SOLVERS) == {"gamg", "direct"}
+    assert set(SOLVERS) == {"gamg", "direct"}
     with pytest.raises(CaseError) as e:
         load_case(path, ["pressure.solver=lu"])
     assert e.value.key == "pressure.solver" and "gamg" in str(e.value)
