@@ -141,11 +141,12 @@ def test_still_water_at_any_particles_per_cell(comm: MPI.Comm, per_cell: int) ->
 @pytest.mark.serial_only  # as the 4 x 4 case above
 def test_still_water_needs_the_fit_radius_in_cells(comm: MPI.Comm) -> None:
     """The same tank at 4 x 4 per cell with a fit radius of 1 cell leaves the lattice
-    (measured 0.35 m/s; the paper's reading, 0.675 cells, stops with energy growth at
-    0.18 s): the 2-cell default is what keeps it still."""
+    (measured: 2.4e-2 to 3.1e-2 m/s over 0.3-0.4 s, 0.35 m/s by 0.9 s; the paper's
+    reading, 0.675 cells, stops with energy growth at 0.18 s): the 2-cell default is what
+    keeps it still. 0.4 s is enough to show it (CI time)."""
     sim, rows = run_case(comm, "cases/hydrostatic.toml",
                          [*STILL_TANK, "particles.spacing=0.0025",
-                          "method.pressure_fit_radius=1"])
+                          "method.pressure_fit_radius=1", "time.end=0.4"])
     sim.destroy()
     assert max(r["max_speed"] for r in rows if r["time"] >= 0.3) > STILL_BOUND
 
