@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from gimp_par import rundir
-from gimp_par.case import Case, CaseError, parse_case
+from gimp_par.case import Case, CaseError
 
 STANDING_WAVE_TOLERANCE = 0.03  # at 40 cells of depth (measured 3.1% at 20, 2.1% at 40)
 FREE_FALL_TOLERANCE = 0.01
@@ -70,12 +70,10 @@ def load_run(run_dir: Path) -> tuple[Case, dict[str, np.ndarray]]:
     """The case of a finished run (with its overrides) and its time series by column."""
     run_dir = Path(run_dir)
     try:
-        text = rundir.read_case_text(run_dir)
-        overrides = rundir.run_overrides(run_dir)
+        case = rundir.read_case(run_dir)
         cols = rundir.read_timeseries(run_dir, allow_empty=True)
     except rundir.RunDirError as e:
         raise CaseError("RUN_DIR", str(run_dir), f"is not a finished gimp_par run ({e})") from None
-    case = parse_case(text, str(rundir.case_path(run_dir)), overrides)
     if not cols:
         raise CaseError("RUN_DIR", str(run_dir), "has an empty time series")
     return case, cols

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -61,17 +62,31 @@ def read_case(run_dir: Path) -> Case:
     return parse_case(read_case_text(run_dir), str(case_path(run_dir)), run_overrides(run_dir))
 
 
-def read_timeseries(run_dir: Path, allow_empty: bool = False) -> dict[str, np.ndarray]:
+def read_timeseries(run_dir: Path, allow_empty: bool = False,
+                    partial: bool = False) -> dict[str, np.ndarray]:
     """timeseries.csv, one float array per column (SI units, as written); with
-    allow_empty an empty dict for a series without rows, else RunDirError."""
+    allow_empty an empty dict for a series without rows, else RunDirError. partial: the
+    series of a run that may have crashed while writing it (the study's view): a missing
+    file or no rows give an empty dict, a missing or unparsable value nan."""
     path = Path(run_dir) / TIMESERIES_FILE
     try:
         with path.open(encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
     except OSError as e:
+        if partial:
+            return {}
         raise RunDirError(f"{path}: {e}") from None
     if not rows:
-        if allow_empty:
+        if allow_empty or partial:
             return {}
         raise RunDirError(f"{path} has no rows")
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    number = _number_or_nan if partial else float
+    return {k: np.array([number(r.get(k)) for r in rows]) for k in rows[0]}
+
+
+def _number_or_nan(text: str | None) -> float:
+    """float(text), nan for a missing or unparsable value (a truncated last row)."""
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan

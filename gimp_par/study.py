@@ -40,8 +40,10 @@ from typing import Any
 
 import numpy as np
 
+from gimp_par import rundir
 from gimp_par.errors import EXIT_BAD_INPUT, SIMULATION_FAILURES, CaseError
 from gimp_par.health import ENERGY_GROWTH_LIMIT, energy_growth_exceeds, energy_scale
+from gimp_par.output import RUN_FILE, TIMING_FILE
 
 RESOLUTION = "resolution"
 """Sweep key for a/h: grid.cell_size = particles.spacing = a / value."""
@@ -490,25 +492,6 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _read_timeseries(path: Path) -> dict[str, np.ndarray]:
-    """timeseries.csv as columns; empty if missing or without rows."""
-    try:
-        with path.open() as f:
-            rows = list(csv.DictReader(f))
-    except OSError:
-        return {}
-    if not rows:
-        return {}
-
-    def num(x: str | None) -> float:
-        try:
-            return float(x) if x not in (None, "") else math.nan
-        except ValueError:
-            return math.nan
-
-    return {k: np.array([num(r.get(k)) for r in rows]) for k in rows[0]}
-
-
 def is_done(run_dir: Path, run: PlannedRun, timeout_s: float) -> bool:
     """True if `run_dir` holds a finished launch of `run` (resume skips it).
 
@@ -520,7 +503,7 @@ def is_done(run_dir: Path, run: PlannedRun, timeout_s: float) -> bool:
     marker = _read_json(run_dir / MARKER_FILE)
     if marker is not None and list(marker.get("overrides", [])) != list(run.overrides):
         return False
-    rj = _read_json(run_dir / "run.json") or {}
+    rj = _read_json(run_dir / RUN_FILE) or {}
     if rj.get("status") in ("completed", "failed"):
         return True
     if marker is None or (marker.get("exit_code") is None and not marker.get("timed_out")):
@@ -553,10 +536,10 @@ def _generic_figures(ts: Mapping[str, np.ndarray]) -> dict[str, float]:
 def collect(run_dir: Path, run: PlannedRun, study: Study) -> dict[str, Any]:
     """The results row of a finished run: parameters, outcome, reason, wall_s (s),
     steps, simulated end time t_s (s), ranks, the figures (fractions), message."""
-    rj = _read_json(run_dir / "run.json") or {}
+    rj = _read_json(run_dir / RUN_FILE) or {}
     marker = _read_json(run_dir / MARKER_FILE) or {}
-    timing = _read_json(run_dir / "timing.json") or {}
-    ts = _read_timeseries(run_dir / "timeseries.csv")
+    timing = _read_json(run_dir / TIMING_FILE) or {}
+    ts = rundir.read_timeseries(run_dir, partial=True)
     info = dict(rj)
     info["exit_code"] = marker.get("exit_code")
     info["timed_out"] = bool(marker.get("timed_out", False))
@@ -633,7 +616,7 @@ def launch(study: Study, run: PlannedRun, run_dir: Path, ranks: int) -> dict[str
     propagates without a record, so the run counts as interrupted.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("timing.json", MARKER_FILE):
+    for name in (TIMING_FILE, MARKER_FILE):
         (run_dir / name).unlink(missing_ok=True)
     cmd = command(study, run, run_dir, ranks)
     pkg_root = str(Path(__file__).resolve().parent.parent)

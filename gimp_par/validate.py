@@ -236,13 +236,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     run_dir = args.run_dir
     try:
-        rundir.read_timeseries(run_dir)
+        errs = evaluate(run_dir)
     except rundir.RunDirError as e:
         print(f"gimp_par.validate: error: {e}", file=sys.stderr)
         return 2
     report = args.report or run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
-    errs = evaluate(run_dir)
     geo = run_geometry(run_dir)
     plots = [] if args.no_plots else _plots(run_dir, report, geo)
     gates = {

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import ROOT
 
@@ -40,3 +41,18 @@ def test_missing_and_empty_files_name_the_path(tmp_path: Path) -> None:
     assert rundir.run_overrides(run, missing_ok=True) == []
     with pytest.raises(rundir.RunDirError, match="case.toml"):
         rundir.read_case_text(tmp_path / "nothing")
+
+
+def test_partial_reads_a_crashed_runs_series(tmp_path: Path) -> None:
+    """The study's view of a run that may have crashed: a truncated last row reads as
+    nan, a missing series as empty; the strict reader refuses both."""
+    run = _fake_run(tmp_path / "run", rows="time,front\n0,0.1\n0.5,\n")
+    ts = rundir.read_timeseries(run, partial=True)
+    assert ts["time"].tolist() == [0.0, 0.5] and ts["front"][0] == 0.1
+    assert np.isnan(ts["front"][1])
+    with pytest.raises(ValueError):
+        rundir.read_timeseries(run)
+    (run / "timeseries.csv").unlink()
+    assert rundir.read_timeseries(run, partial=True) == {}
+    with pytest.raises(rundir.RunDirError):
+        rundir.read_timeseries(run)
