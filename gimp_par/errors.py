@@ -25,7 +25,7 @@ class CaseError(ValueError):
 
 
 # The reasons a run stops with SimulationError: the first word of its message, which
-# run.json records and the study classifies (gimp_par.study)
+# run.json records and the study classifies (gimp_par.tools.study)
 SIMULATION_FAILURES = ("non_finite", "particles_escaped", "ksp_diverged", "dt_too_small",
                        "ghost_width", "energy_growth", "direct_solve_too_big", "output_failed")
 
@@ -63,7 +63,7 @@ class RaisingArgumentParser(argparse.ArgumentParser):
 
 
 def add_override_option(parser: argparse.ArgumentParser) -> None:
-    """The repeatable `--set SECTION.KEY=VALUE` case override (gimp_par.case.apply_overrides)."""
+    """The repeatable `--set SECTION.KEY=VALUE` case override (config.case.apply_overrides)."""
     parser.add_argument(
         "--set",
         dest="overrides",

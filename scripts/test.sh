@@ -35,8 +35,8 @@ run_leg() {
   return $rc
 }
 run_leg 2 1200 "" tests || exit $?
-run_leg 3 600 " (3 x 1): the rank-count and band tests" tests/test_ranks.py tests/test_band.py \
+run_leg 3 600 " (3 x 1): the rank-count and band tests" tests/run/test_ranks.py tests/method/test_band.py \
   || exit $?
-run_leg 4 900 " (2 x 2): the decomposition tests" tests/test_ranks.py tests/test_band.py \
-  tests/test_transfers_parallel.py tests/test_restart.py tests/test_balance.py \
-  tests/test_direct_solver.py
+run_leg 4 900 " (2 x 2): the decomposition tests" tests/run/test_ranks.py tests/method/test_band.py \
+  tests/domain/test_transfers_parallel.py tests/run/test_restart.py tests/domain/test_balance.py \
+  tests/method/test_direct_solver.py

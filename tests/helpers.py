@@ -7,14 +7,14 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from gimp_par.case import load_case
-from gimp_par.simulation import Simulation
-from gimp_par.step import light_phase_reference
+from gimp_par.config.case import load_case
+from gimp_par.method.step import light_phase_reference
+from gimp_par.run.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 
 # a channel with an inflow on the left and an outflow on the right, 0.25 s
-# (tests/test_scenes.py, tests/test_restart.py)
+# (tests/validation/test_scenes.py, tests/run/test_restart.py)
 THROUGH = """
 name = "through"
 [tank]
@@ -114,7 +114,7 @@ def factor_nonzeros(A, ordering: str) -> int:
 # messages arrive, so wherever a rank hears from more than one other (3 ranks and up) two
 # runs of one case can differ at round-off: on 2 x 2 from the first step (2e-13 m),
 # growing with the flow's sensitivity to 3e-10 m in particle position after 52 steps of
-# the coarse dam break (tests/test_band.py); on 3 x 1 now and then (1.1e-16 m in 1 of 4
+# the coarse dam break (tests/method/test_band.py); on 3 x 1 now and then (1.1e-16 m in 1 of 4
 # runs of the still tank). CG + Jacobi or block Jacobi and the direct solve are bit for
 # bit on 4 ranks; GAMG is on 1 and 2 (docs/performance.md).
 GAMG_ROUNDOFF_BOUND = {"x": 1e-8, "y": 1e-8, "u": 1e-6, "v": 1e-6}  # m, m/s

@@ -26,7 +26,7 @@ def _ramp(d: float, half_width: float, ramp_width: float, beta: float) -> float:
 @nb.njit(cache=True, inline="always")
 def side_faces(x: float, y: float, bkind: np.ndarray, lx: float, ly: float, h: float
                ) -> tuple[int, int, int, int]:
-    """Kinds (1 = prescribed velocity, 0 = open; gimp_par/boundary.py) of the left,
+    """Kinds (1 = prescribed velocity, 0 = open; gimp_par/domain/boundary.py) of the left,
     right, bottom and top boundary faces level with the point (x, y) (m)."""
     nx = int(lx / h + 0.5)
     ny = int(ly / h + 0.5)
@@ -135,7 +135,7 @@ def advance_particles(
     it with the midpoint correction of step.py). At a wall the particle's domain stays
     inside the tank and its velocity (u, v) into the wall is removed; a particle whose
     centre crosses an open face leaves the run (keep[a] = False). The boundary face level
-    with the new position decides (bkind, gimp_par/boundary.py). Returns the number
+    with the new position decides (bkind, gimp_par/domain/boundary.py). Returns the number
     removed."""
     removed = 0
     for a in range(n):

@@ -8,12 +8,12 @@ cell c, with k_f = rho0 / rho_f on each face f of c that is an unknown,
 
 (p_nb = 0 and k_f doubled on an open-boundary face: p = 0 on the boundary itself;
 boundary faces that prescribe their velocity (walls: 0, inflow segments: the inflow
-speed; `bkind`/`bvel`, gimp_par/boundary.py) and obstacle faces are not unknowns), and
+speed; `bkind`/`bvel`, gimp_par/domain/boundary.py) and obstacle faces are not unknowns), and
 afterwards
 v_f = v*_f - dt / rho_f * (G p)_f. Face arrays are local ghosted `[jl, il]` arrays
 (design.md); a face's density is the P2G mass density with the light-phase floor.
 
-With a pressure band (gimp_par/band.py) the field FA_HELD of `faces` flags, per cell
+With a pressure band (gimp_par/method/band.py) the field FA_HELD of `faces` flags, per cell
 (i, j) at node (i, j), the cells held at the light phase's hydrostatic pressure
 `p_h = eps_rho (ref + gx x_c + gy y_c)`: their rows read `p_c = p_h`, and a solved row
 next to one moves `k_f p_h` to its right-hand side, so the matrix stays symmetric.
@@ -102,7 +102,7 @@ def face_velocities(
     acc: summed P2G fields (gny, gnx, 5); prev: last step's state (gny, gnx, 8), whose
     S_UNEW/S_VNEW keep the light phase's velocity (air memory); air_mass = rho_min h^2
     (kg per unit depth); nu kinematic viscosity (m^2/s, 0 = not modelled); bkind/bvel:
-    the boundary faces (gimp_par/boundary.py); noslip: flags for left, right, bottom,
+    the boundary faces (gimp_par/domain/boundary.py); noslip: flags for left, right, bottom,
     top. Writes `faces` (gny, gnx, N_FACE_FIELDS).
     """
     gny, gnx = acc.shape[0], acc.shape[1]

@@ -354,7 +354,7 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
     a bin meets itself, its east neighbour and the three bins above it, and the sums
     gather in acc_x, acc_y (scratch, length >= n_all, in the sorted order). bkind
     (int64[4, n]: boundary faces of the left, right, bottom, top sides, 1 = prescribed
-    velocity; gimp_par/boundary.py) at x = 0, lx, y = 0, ly (m), faces of side h: each
+    velocity; gimp_par/domain/boundary.py) at x = 0, lx, y = 0, ly (m), faces of side h: each
     wall (the face level with a) within the radius of a adds the mirror images b' of
     all particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0
     in kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.

@@ -1,0 +1,145 @@
+"""The tank's boundary faces: walls, open sides, inflow and outflow segments.
+
+Each side of the tank is a row of faces, one per cell along it. A face either
+prescribes the normal velocity (a wall: 0; an inflow segment: the inflow speed) or is
+open (pressure 0 on the boundary; particles whose centre crosses it leave the run). The
+kernels read two arrays indexed `[side, k]`, side 0 left, 1 right, 2 bottom, 3 top (the
+order of `case.SIDES`), k the cell index along the side (j on left/right, i on
+bottom/top):
+
+- `kind` (int64): 1 = the face prescribes its normal velocity, 0 = open;
+- `velocity` (float64, m/s): the prescribed face velocity, as the grid component
+  (u on the left and right sides, v on the bottom and top: positive along the axis).
+
+An inflow of speed U through a segment of length L brings in, between `start` and `stop`,
+the depth `D(t) = U (clip(t, start, stop) - start)` of fluid. Its particles enter in
+layers one spacing `s` apart: layer k (k = 0, 1, ...) is added once `D >= (k + 1) s`, at
+the depth `D - (k + 1/2) s` from the side, with the inflow velocity, mass `rho s^2`. So
+the volume added is `s L floor(D / s)`, within one layer of `D L`. Layers depend only on
+the simulated time, so runs are deterministic and restarts need no extra state. Global
+ids continue after the initial particles: layer by layer, segment by segment.
+
+Plain functions on arrays, no MPI: each rank keeps the new particles in its own cells.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gimp_par.config.case import SIDES, Port
+
+# inward normal of each side, as a sign along its axis (x for left/right, y for bottom/top)
+INWARD = (1.0, -1.0, 1.0, -1.0)
+
+
+def is_closed(kind: np.ndarray, nxc: int, nyc: int) -> bool:
+    """No boundary face is open (`kind` [side, k], 1 = prescribed velocity): the
+    pressure is then fixed only up to a constant."""
+    return bool(np.all(kind[:2, :nyc] == 1) and np.all(kind[2:, :nxc] == 1))
+
+
+@dataclass(frozen=True)
+class Inflow:
+    """One inflow segment, in the units of the run (m, s, m/s)."""
+
+    side: int
+    k0: int
+    k1: int
+    speed: float
+    start: float
+    stop: float
+    n_per_layer: int  # particles per layer: segment length / spacing
+    id_offset: int  # ids of this segment within a layer: id_offset .. + n_per_layer
+
+    def depth(self, t: float) -> float:
+        """Depth of fluid (m) that has entered by time t."""
+        return self.speed * (min(max(t, self.start), self.stop) - self.start)
+
+
+class Boundary:
+    """Face kinds and prescribed velocities of the four sides, and the inflow layers."""
+
+    def __init__(self, nxc: int, nyc: int, h: float, wall_flags: tuple[int, ...],
+                 ports: tuple[Port, ...], spacing: float, first_inflow_id: int) -> None:
+        self.nxc, self.nyc, self.h, self.spacing = nxc, nyc, h, spacing
+        n = max(nxc, nyc)
+        self.kind = np.zeros((4, n), np.int64)
+        self.velocity = np.zeros((4, n))
+        for side in range(4):
+            self.kind[side, :] = wall_flags[side]
+        self.first_inflow_id = first_inflow_id
+        per_cell = round(h / spacing)
+        inflows = []
+        offset = 0
+        for port in ports:
+            side = SIDES.index(port.side)
+            if port.kind == "outflow":
+                self.kind[side, port.k0:port.k1] = 0
+                continue
+            self.kind[side, port.k0:port.k1] = 1
+            n_layer = (port.k1 - port.k0) * per_cell
+            inflows.append(Inflow(side, port.k0, port.k1, port.speed, port.start, port.stop,
+                                  n_layer, offset))
+            offset += n_layer
+        self.inflows = tuple(inflows)
+        self.ids_per_layer = offset
+        self.n_outflows = sum(p.kind == "outflow" for p in ports)
+
+    @property
+    def closed(self) -> bool:
+        """No face is open: the pressure is fixed only up to a constant."""
+        return is_closed(self.kind, self.nxc, self.nyc)
+
+    @property
+    def max_inflow_speed(self) -> float:
+        """The fastest inflow (m/s), 0 without inflows (for the CFL step)."""
+        return max((f.speed for f in self.inflows), default=0.0)
+
+    def set_step(self, t: float, dt: float) -> None:
+        """Prescribe the inflow faces' velocity for the step [t, t + dt): the mean
+        speed over the step, so the volume through the faces is that of the layers."""
+        for f in self.inflows:
+            mean = (f.depth(t + dt) - f.depth(t)) / dt if dt > 0 else 0.0
+            self.velocity[f.side, f.k0:f.k1] = INWARD[f.side] * mean
+
+    def new_layers(self, t0: float, t1: float) -> list[tuple[Inflow, int]]:
+        """(segment, layer index) of every layer due in (t0, t1]."""
+        s = self.spacing
+        due = []
+        for f in self.inflows:
+            k_from = math.floor(f.depth(t0) / s + 1e-9)
+            k_to = math.floor(f.depth(t1) / s + 1e-9)
+            due.extend((f, k) for k in range(k_from, k_to))
+        return due
+
+    def layer_particles(self, t1: float, layers: list[tuple[Inflow, int]]
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Positions x, y (m), velocities u, v (m/s) and global ids of the layers' particles
+        at time t1."""
+        s, lx, ly = self.spacing, self.nxc * self.h, self.nyc * self.h
+        xs, ys, us, vs, ids = [], [], [], [], []
+        for f, k in layers:
+            depth = f.depth(t1) - (k + 0.5) * s
+            along = f.k0 * self.h + (np.arange(f.n_per_layer) + 0.5) * s
+            normal = {0: depth, 1: lx - depth, 2: depth, 3: ly - depth}[f.side]
+            speed = INWARD[f.side] * f.speed
+            if f.side < 2:
+                xs.append(np.full(f.n_per_layer, normal))
+                ys.append(along)
+                us.append(np.full(f.n_per_layer, speed))
+                vs.append(np.zeros(f.n_per_layer))
+            else:
+                xs.append(along)
+                ys.append(np.full(f.n_per_layer, normal))
+                us.append(np.zeros(f.n_per_layer))
+                vs.append(np.full(f.n_per_layer, speed))
+            ids.append(self.first_inflow_id + k * self.ids_per_layer + f.id_offset
+                       + np.arange(f.n_per_layer))
+        if not xs:
+            e = np.zeros(0)
+            return e, e, e, e, np.zeros(0, np.int64)
+        return (np.concatenate(xs), np.concatenate(ys), np.concatenate(us),
+                np.concatenate(vs), np.concatenate(ids).astype(np.int64))

@@ -1,0 +1,440 @@
+"""One time step of the uGIMP incompressible solver, in the order of METHOD.md.
+
+1. P2G (S*): mass and momentum onto the staggered faces and cell centres, reverse
+   scatter-add of ghost contributions, ghost fill.
+2. Face velocities v^n (the light phase keeps its velocity: air memory) and the
+   intermediate velocity v* = v^n + dt g (+ dt nu lap v^n when viscosity is modelled).
+3. The variational pressure solve and the projection v^{n+1} = v* - dt/rho G p.
+4. G2P (bilinear uGIMP S, renormalised over faces with mass or a prescribed velocity):
+   v_MPM = alpha v_FLIP + (1 - alpha) v_PIC.
+5. SPH pressure gradient (when beta < 1): least-squares particle pressure, ghost
+   particles, <grad p>_a = sum_b (p_a + p_b) grad W_ab V_b, v_SPH = v^n + dt (g - <grad p>/rho).
+6. v = beta_a v_MPM + (1 - beta_a) v_SPH, with beta_a raised to 1 near walls.
+7. x += dt v, kept inside the tank (walls) or removed (open sides); migration.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+from mpi4py import MPI
+
+from gimp_par.domain.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
+from gimp_par.domain.particles import Exchanger, Particles
+from gimp_par.kernels import gimp, poisson, sph
+from gimp_par.kernels.motion import advance_particles, blend_velocities, keep_out_of_obstacles
+from gimp_par.method.pressure import PressureSolver, SolveStats
+
+
+@dataclass(frozen=True)
+class Physics:
+    """What the step needs to know about the scene, in SI units."""
+
+    rho0: float
+    gravity: tuple[float, float]
+    nu: float  # kinematic viscosity (m^2/s), 0 = not modelled
+    spacing: float
+    alpha: float
+    beta: float
+    sph_radius: float  # m
+    fit_radius: float  # m: the least-squares particle pressure's radius
+    air_density_ratio: float
+    wall_beta_width: float  # m
+    noslip: tuple[int, int, int, int]
+    sph_velocity_base: str = "grid"  # "grid" or "particle" (docs/method.md section 6)
+    scheme: str = "rate"  # "rate" or "paper": how alpha acts in time (flip_fraction)
+
+    @property
+    def has_sph(self) -> bool:
+        """The SPH pressure-gradient correction is computed only when beta < 1."""
+        return self.beta < 1.0
+
+    @property
+    def has_viscosity(self) -> bool:
+        return self.nu > 0.0
+
+
+@dataclass
+class Timers:
+    """Accumulated wall time per phase (s)."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+
+    def add(self, phase: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        self.seconds[phase] += t1 - t0
+        return t1
+
+
+@dataclass
+class StepResult:
+    """Per-rank facts about one step (reduced over ranks by the caller)."""
+
+    solve: SolveStats
+    min_distance: float
+    out_of_array: int
+    lost: int
+    removed: int
+
+
+class Stepper:
+    """Advances the particles of one rank by one step (collective over the grid's ranks)."""
+
+    def __init__(
+        self,
+        grid: Grid,
+        parts: Particles,
+        exchanger: Exchanger,
+        solver: PressureSolver,
+        physics: Physics,
+    ) -> None:
+        self.grid, self.parts, self.exchanger, self.solver = grid, parts, exchanger, solver
+        self.phys = physics
+        self.timers = Timers()
+        self.half_width = 0.5 * physics.spacing
+        # obstacle rectangles in m (x0, x1, y0, y1), once: the grid's are in cells
+        self.obstacle_rects = grid.obstacles.astype(np.float64) * grid.h
+        self._work: dict[str, np.ndarray] = {}
+        g = grid
+        # SPH cell list covering the ghosted region plus the radius, bins of side r (at
+        # K x K particles per cell r < h: bins of h would scan 2-4x the candidates)
+        r = physics.sph_radius
+        self.bin = r  # the search covers the 3 x 3 bins around a particle: side >= r
+        gx0, gx1 = g.ghost_nodes.i0 * g.h - r, g.ghost_nodes.i1 * g.h + r
+        gy0, gy1 = g.ghost_nodes.j0 * g.h - r, g.ghost_nodes.j1 * g.h + r
+        self.bin_origin = (gx0, gy0)
+        self.nbins = (math.ceil((gx1 - gx0) / self.bin), math.ceil((gy1 - gy0) / self.bin))
+        self.cell_start = np.zeros(self.nbins[0] * self.nbins[1] + 1, np.int64)
+        self.air_mass = physics.air_density_ratio * physics.rho0 * g.h * g.h
+        self.noslip = np.asarray(physics.noslip, np.int64)
+        self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
+        self.clip_negative = True
+        self.light_ref = light_phase_reference(g, physics.gravity)
+        # state of the previous step starts at rest
+        g.local_view(g.state_local, N_STATE_FIELDS)[...] = 0.0
+
+    def work(self, name: str, n: int, dtype: type = np.float64) -> np.ndarray:
+        """A reusable per-particle scratch array of length n (grows, never shrinks)."""
+        a = self._work.get(name)
+        if a is None or a.size < n:
+            a = np.zeros(max(n, 16) * 5 // 4, dtype)
+            self._work[name] = a
+        return a[:n]
+
+    def transfer_to_grid(self) -> tuple[np.ndarray, int]:
+        """P2G into the ghosted local array, reverse scatter-add, ghost fill."""
+        g, p = self.grid, self.parts
+        acc = g.local_view(g.p2g_local, N_P2G_FIELDS)
+        acc[...] = 0.0
+        gi0, gj0 = g.origin
+        bad = gimp.p2g(
+            p.x, p.y, p.u, p.v, p.mass, p.n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, acc
+        )
+        g.reverse_scatter_add()
+        return g.local_view(g.p2g_local, N_P2G_FIELDS), int(bad)
+
+    def grid_to_particles(
+        self, fields: np.ndarray, alpha: float, out_u: np.ndarray, out_v: np.ndarray
+    ) -> int:
+        """G2P of a ghosted state-layout array onto this rank's particles (eq. 4)."""
+        g, p = self.grid, self.parts
+        gi0, gj0 = g.origin
+        return gimp.g2p(
+            p.x, p.y, p.u, p.v, p.n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, fields,
+            alpha, out_u, out_v,
+        )
+
+    def move_velocity(self, state: np.ndarray, dt: float, u0: np.ndarray, v0: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, int]:
+        """The velocity (m/s) that moves the particles over dt (s): their own velocity
+        plus the midpoint correction of the grid's, `v_g(x + dt/2 v_g(x)) - v_g(x)`
+        (v_g: the PIC interpolation of the projected v^{n+1}; u0, v0: v_g(x), from the
+        step's G2P pass). For a divergence-free v_g the move then keeps the particles'
+        area to O(dt^4) per step, against O(dt^2) for x += dt v (docs/method.md section
+        6). Also returns the count of reads beyond the ghosts (0 = fine)."""
+        p, g = self.parts, self.grid
+        n = p.n
+        u1, v1 = self.work("pic_u1", n), self.work("pic_v1", n)
+        xm, ym = self.work("mid_x", n), self.work("mid_y", n)
+        gi0, gj0 = g.origin
+        np.multiply(u0, 0.5 * dt, out=xm)
+        xm += p.x[:n]
+        np.multiply(v0, 0.5 * dt, out=ym)
+        ym += p.y[:n]
+        bad = gimp.g2p(xm, ym, u0, v0, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
+                       state, 0.0, u1, v1)
+        mu, mv = self.work("move_u", n), self.work("move_v", n)
+        np.subtract(u1, u0, out=mu)
+        mu += p.u[:n]
+        np.subtract(v1, v0, out=mv)
+        mv += p.v[:n]
+        return mu, mv, int(bad)
+
+    def _gauge_closed(self, state: np.ndarray) -> None:
+        """Pressure gauge of a closed tank (the solve fixes no level; docs/method.md):
+        the light phase's hydrostatic pressure is set to 0 on average, as the open side
+        does in an open tank; a tank without light phase gauges its smallest particle
+        pressure to 0. Collective."""
+        p, ph, comm = self.parts, self.phys, self.grid.comm
+        eps_rho = ph.air_density_ratio * ph.rho0
+        total, count = light_phase_level(state, self.grid, eps_rho, ph.gravity)
+        glob = comm.allreduce(np.array([total, float(count)]))
+        if glob[1] > 0:
+            gx_, gy_ = ph.gravity
+            p.p[:] -= glob[0] / glob[1] + eps_rho * (gx_ * p.x + gy_ * p.y)
+        else:
+            local_min = float(p.p.min()) if p.n else math.inf
+            p.p[:] -= comm.allreduce(local_min, op=MPI.MIN)
+
+    def step(self, dt: float, want_min_distance: bool = True,
+             flip_fraction: float | None = None, kick: float | None = None) -> StepResult:
+        """Move the particles by dt (s). Collective. The smallest particle distance (a
+        diagnostic of the time series) costs a scalar pass over the neighbours: only if
+        wanted. `flip_fraction`: the FLIP fraction of eq. 4 for this step
+        (flip_fraction()); None = physics.alpha, the paper's per-step value. `kick` (s):
+        the time over which the forces change the velocities (the grid step, eq. 8);
+        None = dt. The leapfrog of scheme "rate" gives (dt_prev + dt) / 2, half a step
+        at the start (docs/method.md section 7)."""
+        g, p, ph, T = self.grid, self.parts, self.phys, self.timers
+        alpha = ph.alpha if flip_fraction is None else flip_fraction
+        dt_move = dt
+        dt = dt if kick is None else kick
+        t0 = time.perf_counter()
+        acc, bad = self.transfer_to_grid()
+        t0 = T.add("p2g", t0)
+
+        prev = g.local_view(g.state_local, N_STATE_FIELDS)
+        self.solver.update_band(acc)
+        self.solver.compute_faces(
+            acc,
+            prev,
+            dt,
+            ph.gravity,
+            self.air_mass,
+            ph.nu if ph.has_viscosity else 0.0,
+            self.noslip,
+        )
+        self.solver.assemble(dt)
+        t0 = T.add("assembly", t0)
+        stats = self.solver.solve()
+        t0 = T.add("solve", t0)
+        self.solver.project(acc, dt)
+        g.fill_state_ghosts()
+        state = g.local_view(g.state_local, N_STATE_FIELDS)
+        t0 = T.add("projection", t0)
+
+        n = p.n
+        gi0, gj0 = g.origin
+        u_mpm, v_mpm = self.work("u_mpm", n), self.work("v_mpm", n)
+        grid_base = ph.has_sph and ph.sph_velocity_base == "grid"
+        midpoint = ph.scheme != "paper"
+        du, dv = self.work("du", n), self.work("dv", n)
+        if grid_base or midpoint:
+            # method.sph_velocity_base = "grid": v_SPH starts from the grid's velocity
+            # before its pressure push, v_MPM + S(v* - v^{n+1}) (PIC weights; gravity is
+            # in v*), interpolated in the same pass as v_MPM; so is v_PIC, where the
+            # move's midpoint correction starts ("rate")
+            pic_u, pic_v = self.work("pic_u0", n), self.work("pic_v0", n)
+            fu, fv = ((poisson.FA_USTAR, poisson.FA_VSTAR) if grid_base else (-1, -1))
+            bad += gimp.g2p_with_pic(
+                p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, state,
+                alpha, u_mpm, v_mpm, self.solver.faces, fu, fv, du, dv, pic_u, pic_v)
+        else:
+            bad += self.grid_to_particles(state, alpha, u_mpm, v_mpm)
+        t0 = T.add("g2p", t0)
+
+        min_dist = math.inf
+        gxa, gya = self.work("gx", n), self.work("gy", n)
+        if ph.has_sph:
+            bad += sph.ls_pressure(
+                p.x, p.y, n, g.h, ph.fit_radius, gi0, gj0, g.nxc, g.nyc, state, p.p
+            )
+            if self.light_ref is not None:
+                # gauge: 0 at the free surface (docs/method.md section 6)
+                eps_rho = ph.air_density_ratio * ph.rho0
+                gx_, gy_ = ph.gravity
+                p.p[:] -= eps_rho * (self.light_ref + gx_ * p.x + gy_ * p.y)
+            else:
+                self._gauge_closed(state)
+            t0 = T.add("sph", t0)
+            allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
+            t0 = T.add("ghosts", t0)
+            n_all = allp["x"].size
+            if self.clip_negative:
+                # eq. 7 repels only with positive pressure; negative pressure would attract
+                # particles (tensile instability), so it enters the SPH term as 0
+                np.maximum(allp["p"], 0.0, out=allp["p"])
+            order = self.work("order", n_all, np.int64)
+            sph.build_cell_list(
+                allp["x"],
+                allp["y"],
+                n_all,
+                self.bin,
+                self.bin_origin[0],
+                self.bin_origin[1],
+                self.nbins[0],
+                self.nbins[1],
+                self.cell_start,
+                order,
+            )
+            xs, ys = self.work("xs", n_all), self.work("ys", n_all)
+            ps, vs = self.work("ps", n_all), self.work("vs", n_all)
+            sph.gather_by_bin(order, n_all, allp["x"], allp["y"], allp["p"], allp["vol"],
+                              xs, ys, ps, vs)
+            lx, ly = g.length
+            min_dist = sph.sph_pressure_gradient(
+                xs,
+                ys,
+                ps,
+                vs,
+                order,
+                n,
+                n_all,
+                ph.sph_radius,
+                self.bin,
+                self.bin_origin[0],
+                self.bin_origin[1],
+                self.nbins[0],
+                self.nbins[1],
+                self.cell_start,
+                g.bkind,
+                lx,
+                ly,
+                g.h,
+                ph.rho0,
+                ph.gravity[0],
+                ph.gravity[1],
+                want_min_distance,
+                self.work("acc_x", n_all),
+                self.work("acc_y", n_all),
+                gxa,
+                gya,
+            )
+            gxa *= self.grad_factor
+            gya *= self.grad_factor
+            t0 = T.add("sph", t0)
+        else:
+            gxa[:] = 0.0
+            gya[:] = 0.0
+
+        lx, ly = g.length
+        gx_eff, gy_eff = ph.gravity
+        if grid_base:
+            np.add(u_mpm, du, out=p.u)
+            np.add(v_mpm, dv, out=p.v)
+            gx_eff = gy_eff = 0.0
+        blend_velocities(
+            p.u,
+            p.v,
+            p.mass,
+            p.vol,
+            p.x,
+            p.y,
+            u_mpm,
+            v_mpm,
+            gxa,
+            gya,
+            n,
+            dt,
+            gx_eff,
+            gy_eff,
+            ph.beta if ph.has_sph else 1.0,
+            self.half_width,
+            ph.wall_beta_width,
+            g.bkind,
+            self.noslip,
+            lx,
+            ly,
+            g.h,
+        )
+        keep = self.work("keep", n, np.bool_)
+        mu, mv = p.u, p.v
+        if midpoint:
+            mu, mv, far = self.move_velocity(state, dt_move, pic_u, pic_v)
+            bad += far
+        removed = advance_particles(
+            p.x, p.y, p.u, p.v, mu, mv, n, dt_move, self.half_width, g.bkind, lx, ly, g.h,
+            keep
+        )
+        if g.obstacles.shape[0]:
+            keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width, self.obstacle_rects)
+        if removed:
+            p.keep(keep.copy())
+        t0 = T.add("update", t0)
+        lost = self.exchanger.migrate(p)
+        T.add("migration", t0)
+        return StepResult(stats, min_dist, bad, lost, removed)
+
+
+def flip_fraction(scheme: str, alpha: float, dt: float, crossing_time: float) -> float:
+    """The FLIP fraction of eq. 4 for one step of dt (s) (docs/method.md section 5).
+
+    "paper": alpha, once per step whatever dt. "rate": alpha^(dt / crossing_time), so
+    the PIC share relaxes the particle velocity towards the grid's at the rate
+    -ln(alpha) / crossing_time per second, whatever the number of steps;
+    `crossing_time` (s) is the step at CFL 1, h / (U + sqrt(|g| h)); inf (nothing moves,
+    no gravity) gives pure FLIP for that step.
+    """
+    if scheme == "paper" or alpha >= 1.0:
+        return alpha
+    if alpha <= 0.0:
+        return 0.0
+    if not math.isfinite(crossing_time):
+        return 1.0
+    return alpha ** (dt / crossing_time)
+
+
+def sph_stiffness(radius: float, spacing: float, rho0: float, beta: float) -> float:
+    """omega^2 / P (1/(s^2 Pa)) of the fastest lattice mode of the SPH term.
+
+    Under a locally uniform pressure P, eq. 7 (with its lattice factor kappa, weighted by
+    1 - beta in eq. 8) moves a displaced particle lattice as
+    u'' = -(1 - beta) kappa (2 P V / rho0) D(k) u (docs/method.md section 6), so its fastest
+    mode has omega^2 = 2 (1 - beta) kappa P lambda_max / (rho0 s^2), lambda_max the largest
+    eigenvalue of D over the Brillouin zone (unit spacing). `radius` in spacings,
+    `spacing` s in m, rho0 in kg/m^3.
+    """
+    ks = np.linspace(0.0, math.pi, 17)
+    lam = max(float(np.linalg.eigvalsh(sph.lattice_dynamical_matrix(kx, ky, radius))[1])
+              for kx in ks for ky in ks)
+    kappa = sph.lattice_gradient_factor(1.0, radius)
+    return 2.0 * (1.0 - beta) * kappa * lam / (rho0 * spacing * spacing)
+
+
+def light_phase_level(state: np.ndarray, grid: Grid, eps_rho: float,
+                      gravity: tuple[float, float]) -> tuple[float, int]:
+    """Sum over this rank's owned cells without particle mass (the light phase) of
+    `p_c - eps_rho g.x_c` (Pa), and their count: the light phase's hydrostatic level."""
+    oc, (gi0, gj0), h = grid.owned_cells, grid.origin, grid.h
+    jl = slice(oc.j0 - gj0, oc.j1 - gj0)
+    il = slice(oc.i0 - gi0, oc.i1 - gi0)
+    empty = ~(state[jl, il, gimp.S_MC] > 0.0)
+    if not empty.any():
+        return 0.0, 0
+    xc = (np.arange(oc.i0, oc.i1) + 0.5) * h
+    yc = (np.arange(oc.j0, oc.j1) + 0.5) * h
+    pot = gravity[0] * xc[None, :] + gravity[1] * yc[:, None]
+    level = state[jl, il, gimp.S_P] - eps_rho * pot
+    return float(level[empty].sum()), int(empty.sum())
+
+
+def light_phase_reference(grid: Grid, gravity: tuple[float, float]) -> float | None:
+    """Potential -g.x (m^2/s^2) of the highest point of the open boundary faces (open
+    sides and outflow segments); None if the tank is closed.
+
+    The light phase's hydrostatic pressure at x is eps rho0 (ref + g.x), zero there.
+    """
+    lx, ly = grid.length
+    h = grid.h
+    pot = []
+    for side in range(4):
+        n = grid.nyc if side < 2 else grid.nxc
+        for k in np.flatnonzero(grid.bkind[side, :n] == 0):
+            for e in (k * h, (k + 1) * h):
+                cx, cy = {0: (0.0, e), 1: (lx, e), 2: (e, 0.0), 3: (e, ly)}[side]
+                pot.append(-(gravity[0] * cx + gravity[1] * cy))
+    return max(pot) if pot else None

@@ -1,0 +1,92 @@
+"""Reading a finished run directory: the one place that knows how the tools find a run's
+case, provenance and time series (the names are output.py's, which writes them).
+
+    case = read_case(run_dir)          # case.toml with the run's --set overrides
+    ts = read_timeseries(run_dir)      # timeseries.csv, one float array per column
+
+Used by the checks, the dam-break validation, the convergence comparison and the
+Lobovsky plot. No MPI: these run after the job, on one process.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gimp_par.config.case import Case, parse_case
+from gimp_par.run.output import CASE_FILE, RUN_FILE, TIMESERIES_FILE
+
+
+class RunDirError(ValueError):
+    """A directory that is not a readable gimp_par run (the message names the path)."""
+
+
+def case_path(run_dir: Path) -> Path:
+    """The run's case file: the exact case text the run was started with."""
+    return Path(run_dir) / CASE_FILE
+
+
+def read_run_json(run_dir: Path, missing_ok: bool = False) -> dict[str, Any]:
+    """run.json (provenance, status, wall time); {} if it is missing and missing_ok."""
+    path = Path(run_dir) / RUN_FILE
+    if missing_ok and not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise RunDirError(f"{path}: {e}") from None
+
+
+def run_overrides(run_dir: Path, missing_ok: bool = False) -> list[str]:
+    """The `--set KEY=VALUE` overrides the run was started with (from run.json)."""
+    prov = read_run_json(run_dir, missing_ok).get("provenance", {})
+    return list(json.loads(prov.get("overrides", "[]")))
+
+
+def read_case_text(run_dir: Path) -> str:
+    """The case file's text, before the overrides."""
+    path = case_path(run_dir)
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise RunDirError(f"{path}: {e}") from None
+
+
+def read_case(run_dir: Path) -> Case:
+    """The run's case: its case file with its overrides applied (presets resolved)."""
+    return parse_case(read_case_text(run_dir), str(case_path(run_dir)), run_overrides(run_dir))
+
+
+def read_timeseries(run_dir: Path, allow_empty: bool = False,
+                    partial: bool = False) -> dict[str, np.ndarray]:
+    """timeseries.csv, one float array per column (SI units, as written); with
+    allow_empty an empty dict for a series without rows, else RunDirError. partial: the
+    series of a run that may have crashed while writing it (the study's view): a missing
+    file or no rows give an empty dict, a missing or unparsable value nan."""
+    path = Path(run_dir) / TIMESERIES_FILE
+    try:
+        with path.open(encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        if partial:
+            return {}
+        raise RunDirError(f"{path}: {e}") from None
+    if not rows:
+        if allow_empty or partial:
+            return {}
+        raise RunDirError(f"{path} has no rows")
+    number = _number_or_nan if partial else float
+    return {k: np.array([number(r.get(k)) for r in rows]) for k in rows[0]}
+
+
+def _number_or_nan(text: str | None) -> float:
+    """float(text), nan for a missing or unparsable value (a truncated last row)."""
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan

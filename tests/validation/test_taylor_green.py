@@ -1,0 +1,81 @@
+"""The Taylor-Green vortex (cases/taylor_green.toml) on a coarse copy: the seeded field and
+the kinetic-energy decay rate against the exact solution's 4 nu (pi / L)^2."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from helpers import ROOT, run_case
+from mpi4py import MPI
+
+from gimp_par.config.case import CaseError, load_case
+from gimp_par.tools import checks
+
+# 16 x 16 cells (a quarter of the case's resolution), the case's 0.5 s: 52 steps at the
+# viscous limit h^2 / (4 nu), under 2 s wall
+COARSE = ["grid.cell_size=0.0625"]
+# A slow vortex, U = 1e-3 m/s (Re = 0.01): the particles barely move, so the decay is the
+# viscous term's through the transfers alone, without the scheme's own loss (which the
+# full-speed case adds: docs/validation.md). Measured at 16 x 16 cells, scheme "rate":
+# 3.914 1/s against 3.948 (-0.9%); before the viscous term covered the face rows next to
+# the bottom and left walls, -40%. 2% leaves room for the rank count and the solver.
+SLOW = ["fluid.blocks[0].taylor_green_amplitude=0.001"]
+SLOW_TOLERANCE = 0.02
+
+
+def series(rows: list[dict]) -> dict[str, np.ndarray]:
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def test_taylor_green_field_is_seeded(comm: MPI.Comm) -> None:
+    """The particles start on u = U sin(pi x/L) cos(pi y/L), v = -U cos(pi x/L) sin(pi y/L);
+    on a non-square block v's amplitude is U H / W (divergence-free), added to `velocity`."""
+    from helpers import Rows
+
+    from gimp_par.run.simulation import Simulation
+
+    case = load_case(ROOT / "cases/taylor_green.toml", COARSE[:1])
+    sim = Simulation(case, comm, Rows())
+    p = sim.parts
+    assert comm.allreduce(p.n) == 16 * 16
+    a = math.pi * p.x, math.pi * p.y
+    assert np.allclose(p.u, np.sin(a[0]) * np.cos(a[1]), rtol=0, atol=1e-15)
+    assert np.allclose(p.v, -np.cos(a[0]) * np.sin(a[1]), rtol=0, atol=1e-15)
+    sim.destroy()
+    case = load_case(ROOT / "cases/taylor_green.toml", COARSE[:1] + [
+        "fluid.blocks[0].x=[0.25, 0.75]", "fluid.blocks[0].y=[0.0, 1.0]",
+        "fluid.blocks[0].velocity=[0.1, 0.0]", "fluid.blocks[0].taylor_green_amplitude=2.0"])
+    sim = Simulation(case, comm, Rows())
+    p = sim.parts
+    X, Y = math.pi * (p.x - 0.25) / 0.5, math.pi * p.y
+    assert np.allclose(p.u, 0.1 + 2.0 * np.sin(X) * np.cos(Y), rtol=0, atol=1e-15)
+    assert np.allclose(p.v, -4.0 * np.cos(X) * np.sin(Y), rtol=0, atol=1e-15)
+    sim.destroy()
+
+
+def test_viscous_decay_of_a_slow_vortex(comm: MPI.Comm) -> None:
+    """16 x 16 cells, 0.5 s, U = 1e-3 m/s: the least-squares decay rate of log KE within
+    SLOW_TOLERANCE of 4 nu (pi / L)^2 (nu = 0.1 m^2/s: 3.948 1/s)."""
+    sim, rows = run_case(comm, "cases/taylor_green.toml", [*COARSE, *SLOW])
+    res = checks.taylor_green(sim.case, series(rows))
+    assert res["decay_rate_theory_per_s"] == pytest.approx(4 * 0.1 * math.pi ** 2, rel=1e-12)
+    err, _ = res["figures"]["decay_rate_error"]
+    sim.destroy()
+    assert err <= SLOW_TOLERANCE
+
+
+def test_check_refuses_a_tank_that_is_not_filled() -> None:
+    case = load_case(ROOT / "cases/taylor_green.toml", ["fluid.blocks[0].x=[0.0, 0.5]"])
+    ts = {"time": np.linspace(0, 1, 6), "kinetic_energy": np.ones(6)}
+    with pytest.raises(CaseError, match="fill the tank"):
+        checks.taylor_green(case, ts)
+
+
+def test_amplitude_out_of_range_names_the_key() -> None:
+    with pytest.raises(CaseError) as e:
+        load_case(ROOT / "cases/taylor_green.toml",
+                  ["fluid.blocks[0].taylor_green_amplitude=2000"])
+    assert e.value.key == "fluid.blocks[0].taylor_green_amplitude"
+    assert "[-1000, 1000]" in str(e.value)
