@@ -151,9 +151,9 @@ def _connect_checkpoints(sim: object, out: object, run_dir: Path) -> None:
         return str(write_checkpoint(s, run_dir, state, out.provenance_json, keep))
 
     def on_signal(signum: int, _frame: object) -> None:
-        sim.stop_signal = signum
+        sim.checkpoints.signal_seen = signum
 
-    sim.checkpoint_writer = writer
+    sim.checkpoints.writer = writer
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
     fault = os.environ.get("GIMP_PAR_INJECT_FAULT", "")
@@ -238,8 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(e), EXIT_BAD_INPUT)
 
     from gimp_par.config.pressure_solvers import AUTO, GAMG, solver_kind
+    from gimp_par.run.handlers import log
     from gimp_par.run.output import TIMING_FILE, RunOutput, prepare_run_dir
-    from gimp_par.run.simulation import Simulation, log, run_dir_default
+    from gimp_par.run.simulation import Simulation, run_dir_default
 
     if (case.pressure.solver != AUTO and solver_kind(case.pressure.solver).replicated
             and case.method.pressure_band == 0):

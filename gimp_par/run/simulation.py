@@ -1,7 +1,8 @@
 """Build a run from a validated case and drive the time loop with scheduled handlers.
 
-The loop is `while t < end: dt = choose_dt(); step(dt); handlers`. Handlers run on a
-simulated-time schedule (time series, snapshots) or a wall-clock one (progress). Every
+The loop is `while t < end: dt = choose_dt(); step(dt); handlers`. The handlers
+(gimp_par/run/handlers.py) each keep their own schedule: simulated time (time series,
+snapshots), simulated and wall-clock time (checkpoints), wall-clock time (progress). Every
 step ends with one small all-reduce (fastest particle, health counters), so a failure
 detected on any rank stops every rank at the same step with the same message.
 """
@@ -10,9 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from gimp_par.config.case import Case
 from gimp_par.config.pressure_solvers import AUTO, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import Boundary
-from gimp_par.domain.grid import N_STATE_FIELDS, Grid, ghost_width_for
+from gimp_par.domain.grid import Grid, ghost_width_for
 from gimp_par.domain.particles import (
     FLOAT_FIELDS,
     INT_FIELDS,
@@ -33,10 +32,9 @@ from gimp_par.domain.particles import (
     seed_blocks,
     seeded_id_count,
 )
-from gimp_par.errors import RunStopped, SimulationError
-from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW, sort_key
+from gimp_par.errors import SimulationError
+from gimp_par.kernels.gimp import sort_key
 from gimp_par.kernels.motion import fastest_speed
-from gimp_par.kernels.poisson import max_divergence
 from gimp_par.kernels.sph import lattice_stability
 from gimp_par.method.pressure import PressureSolver, SolveStats, choose_solver, push_options
 from gimp_par.method.step import (
@@ -47,15 +45,8 @@ from gimp_par.method.step import (
     light_phase_reference,
     sph_stiffness,
 )
-from gimp_par.run import diagnostics as diag
-from gimp_par.run.health import (
-    ENERGY_GROWTH_LIMIT,
-    HEALTH_SLOTS,
-    HealthSlot,
-    energy_growth,
-    energy_growth_exceeds,
-    energy_scale,
-)
+from gimp_par.run.handlers import Checkpoints, Progress, Snapshots, TimeSeries, log
+from gimp_par.run.health import HEALTH_SLOTS, HealthSlot
 
 WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 # Every ALIGN_STEPS steps the particles are sorted by cell and the pressure solver builds
@@ -67,12 +58,6 @@ LATTICE_UNSTABLE = -1e-9
 # The SPH term's step limit is SPH_SAFETY x 2 / omega (2 / omega: the explicit update's
 # linear stability limit on the stiffest lattice mode; docs/method.md section 7)
 SPH_SAFETY = 0.5
-
-
-def log(comm: MPI.Comm, msg: str) -> None:
-    """A progress/info line on rank 0 only (stderr, flushed)."""
-    if comm.Get_rank() == 0:
-        print(msg, file=sys.stderr, flush=True)
 
 
 @dataclass
@@ -154,15 +139,16 @@ class Simulation:
             if self.physics.has_sph else 0.0)
         self._make_solvers()
         self.loop = LoopState()
-        # set by the command line: a signal number to stop at (any rank), a function that
-        # writes a checkpoint (collective, returns its path), and a fault to inject for
-        # the tests ((rank, step): raise on that rank before that step)
-        self.stop_signal = 0
-        self.checkpoint_writer: Callable[[Simulation], str] | None = None
+        # the handlers, each on its own schedule (gimp_par/run/handlers.py); the command
+        # line gives the checkpoints their writer and the signal it saw
+        out = case.output
+        self.timeseries = TimeSeries(out.timeseries_interval, case.time.end)
+        self.snapshots = Snapshots(out.interval, case.time.end, out.particles, out.grid)
+        self.checkpoints = Checkpoints(out.checkpoint_interval, out.checkpoint_wall_interval,
+                                       case.time.end, ALIGN_STEPS)
+        self.progress = Progress(out.progress_interval, case.time.end)
+        # a fault to inject for the tests ((rank, step): raise on that rank before that step)
         self.inject_fault: tuple[int, int] | None = None
-        self.stop_requested = False
-        self.wall_checkpoint_due = False
-        self._next_wall_checkpoint = math.inf
         self.dt_limit = ""  # what bound the last step (choose_dt)
         self.dt_limit_steps: dict[str, int] = {}  # steps bound by each limit, this run
         self.rebalances = 0
@@ -433,17 +419,15 @@ class Simulation:
             local[slot.MAX_PRESSURE] = pmax if math.isfinite(pmax) and pmax > 0.0 else 0.0
         local[slot.ESCAPED] = lost
         local[slot.GHOST_WIDTH] = bad
-        local[slot.STOP_SIGNAL] = self.stop_signal  # a signal seen on any rank stops every rank
+        ck = self.checkpoints
+        local[slot.STOP_SIGNAL] = ck.signal_seen  # a signal seen on any rank stops every rank
         if self.comm.rank == 0:  # rank 0's clock decides a wall-clock checkpoint
-            due = time.perf_counter() >= self._next_wall_checkpoint
-            local[slot.WALL_CHECKPOINT] = 1.0 if due else 0.0
+            local[slot.WALL_CHECKPOINT] = 1.0 if ck.wall_clock_due() else 0.0
         glob = np.empty(HEALTH_SLOTS)
         self.comm.Allreduce(local, glob, op=MPI.MAX)
         self.loop.max_speed = glob[slot.MAX_SPEED]
         self.loop.max_pressure = glob[slot.MAX_PRESSURE]
-        self.stop_requested = glob[slot.STOP_SIGNAL] > 0
-        self.stop_signal = int(glob[slot.STOP_SIGNAL])
-        self.wall_checkpoint_due = glob[slot.WALL_CHECKPOINT] > 0
+        ck.note_health(int(glob[slot.STOP_SIGNAL]), bool(glob[slot.WALL_CHECKPOINT] > 0))
         if glob[slot.NON_FINITE] > 0:
             raise SimulationError(
                 "non_finite", f"non-finite particle state at step {self.loop.step}"
@@ -459,207 +443,39 @@ class Simulation:
                 "ghost_width", f"a transfer reached beyond the ghost layer at step {self.loop.step}"
             )
 
-    # -- diagnostics ------------------------------------------------------------------
-    def diagnostics_row(self, wall_elapsed: float) -> dict[str, float | int]:
-        """One time-series row (collective)."""
-        c, g, p, lp = self.case, self.grid, self.parts, self.loop
-        comm = self.comm
-        front, height = diag.front_and_height(comm, p.x, p.y, g.h, 0.5 * c.particles.spacing)
-        ke, pe, mass = diag.energies(comm, p.mass, p.x, p.y, p.u, p.v, c.physics.gravity)
-        state = g.local_view(g.state_local, N_STATE_FIELDS)
-        oc = g.owned_cells
-        owned = (oc.i0, oc.i1, oc.j0, oc.j1)
-        spread, n_int, density = diag.mass_spread(
-            comm, state, g.origin, owned, g.nxc, g.nyc, c.fluid.density * g.h**2, g.wall_flags
-        )
-        md = comm.allreduce(lp.min_distance, op=MPI.MIN)
-        mdiv = comm.allreduce(lp.max_div, op=MPI.MAX)
-        n_tot = comm.allreduce(p.n, op=MPI.SUM)
-        # particles leave only through open faces (a lost one stops the run), so the
-        # count removed needs no per-rank counter, which a checkpoint could not restore
-        removed = c.n_particles + lp.injected - n_tot
-        its = lp.ksp_its_since_row or [0]
-        row: dict[str, float | int] = {
-            "time": lp.t,
-            "dt": lp.last_dt,
-            "step": lp.step,
-            "front": front,
-            "height": height,
-            "kinetic_energy": ke,
-            "potential_energy": pe,
-            "mass": mass,
-            "particles": n_tot,
-            "removed": removed,
-            "injected": lp.injected,
-            "ksp_its": lp.last_stats.iterations if lp.last_stats else 0,
-            "ksp_its_max": max(its),
-            "ksp_its_mean": float(np.mean(its)),
-            "ksp_residual": lp.last_stats.residual if lp.last_stats else 0.0,
-            "ksp_fallbacks": self.solver.fallbacks,
-            "div_max": mdiv,
-            "mass_spread": spread,
-            "interior_cells": n_int,
-            "interior_density": density,
-            "min_distance": md if math.isfinite(md) else float("nan"),
-            "max_speed": lp.max_speed,
-            "wall_time": wall_elapsed,
-        }
-        if c.probes:
-            probes = [(pr.name, pr.x, pr.y) for pr in c.probes]
-            vals = diag.probe_pressures(
-                comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc, bkind=g.bkind,
-                gravity=c.physics.gravity,
-                rho_floor=c.method.air_density_ratio * c.fluid.density)
-            row.update({f"p_{k}": v for k, v in vals.items()})
-        lp.ksp_its_since_row = []
-        return row
-
-    def snapshot_data(self) -> tuple[dict[str, np.ndarray], dict[str, tuple]]:
-        """Local particle arrays and owned grid blocks for a snapshot."""
-        p, g = self.parts, self.grid
-        parts = {
-            "gid": p.gid.copy(),
-            "x": p.x.copy(),
-            "y": p.y.copy(),
-            "u": p.u.copy(),
-            "v": p.v.copy(),
-            "p": p.p.copy(),
-            "rank": np.full(p.n, self.comm.Get_rank(), np.int32),
-        }
-        state = g.local_view(g.state_local, N_STATE_FIELDS)
-        acc = g.local_view(g.p2g_local, 5)
-        oc = g.owned_cells
-        gi0, gj0 = g.origin
-        cs = (slice(oc.j0 - gj0, oc.j1 - gj0), slice(oc.i0 - gi0, oc.i1 - gi0))
-        csp = (slice(oc.j0 - gj0, oc.j1 - gj0), slice(oc.i0 + 1 - gi0, oc.i1 + 1 - gi0))
-        csn = (slice(oc.j0 + 1 - gj0, oc.j1 + 1 - gj0), slice(oc.i0 - gi0, oc.i1 - gi0))
-        u_c = 0.5 * (state[cs + (S_UNEW,)] + state[csp + (S_UNEW,)])
-        v_c = 0.5 * (state[cs + (S_VNEW,)] + state[csn + (S_VNEW,)])
-        origin = (oc.i0, oc.j0)
-        grid = {
-            "mass": (np.ascontiguousarray(acc[cs + (F_MC,)]), origin),
-            "pressure": (np.ascontiguousarray(state[cs + (S_P,)]), origin),
-            "u": (np.ascontiguousarray(u_c), origin),
-            "v": (np.ascontiguousarray(v_c), origin),
-        }
-        on = g.owned_nodes
-        nyf = slice(on.j0 - gj0, min(on.j1, g.nyc) - gj0)
-        nxf = slice(on.i0 - gi0, on.i1 - gi0)
-        grid["u_face"] = (
-            np.ascontiguousarray(state[nyf, nxf, S_UNEW]),
-            (on.i0, on.j0),
-            (g.nyc, g.nxc + 1),
-        )
-        grid["mass_u_face"] = (
-            np.ascontiguousarray(acc[nyf, nxf, F_MU]),
-            (on.i0, on.j0),
-            (g.nyc, g.nxc + 1),
-        )
-        nxv = slice(on.i0 - gi0, min(on.i1, g.nxc) - gi0)
-        nyv = slice(on.j0 - gj0, on.j1 - gj0)
-        grid["v_face"] = (
-            np.ascontiguousarray(state[nyv, nxv, S_VNEW]),
-            (on.i0, on.j0),
-            (g.nyc + 1, g.nxc),
-        )
-        grid["mass_v_face"] = (
-            np.ascontiguousarray(acc[nyv, nxv, F_MV]),
-            (on.i0, on.j0),
-            (g.nyc + 1, g.nxc),
-        )
-        return parts, grid
-
     # -- the loop ---------------------------------------------------------------------
     def run(self, max_steps: int | None = None, progress: bool = True,
             restarted: bool = False) -> LoopState:
         """Advance to time.end (or max_steps); returns the final loop state. Collective.
 
-        `restarted`: the loop state came from a checkpoint, so the t = 0 record is not
-        repeated. Raises RunStopped after writing a checkpoint when a signal arrived.
+        After each step the handlers run in this order: time series, snapshots,
+        checkpoints, progress. `restarted`: the loop state came from a checkpoint, so the
+        t = 0 record is not repeated. Raises RunStopped after writing a checkpoint when a
+        signal arrived.
         """
-        c, lp = self.case, self.loop
-        comm = self.comm
-        out = self.output
+        lp, end = self.loop, self.case.time.end
         t_start = time.perf_counter()
-        next_progress = t_start + c.output.progress_interval if progress else math.inf
-        snap_dt = c.output.interval
-        ck_dt, ck_wall = c.output.checkpoint_interval, c.output.checkpoint_wall_interval
-        if ck_wall > 0:
-            self._next_wall_checkpoint = t_start + ck_wall
+        self.progress.start(self, t_start, progress)
+        self.checkpoints.start(self, t_start, restarted)
         if not restarted:
             # t = 0: the initial state (P2G only, no pressure yet)
-            lp.next_checkpoint = ck_dt if ck_dt > 0 else math.inf
             self.stepper.transfer_to_grid()
-            self._record(out, time.perf_counter() - t_start, snap_dt)
-        last_progress_step, last_progress_wall = lp.step, t_start
-        while lp.t < c.time.end * (1 - 1e-12):
+            self.record(time.perf_counter() - t_start)
+        while lp.t < end * (1 - 1e-12):
             if max_steps is not None and lp.step >= max_steps:
                 break
             res = self.advance()
-            dt = lp.last_dt
-            self._record(out, time.perf_counter() - t_start, snap_dt)
-            self._maybe_checkpoint(ck_dt, ck_wall)
-            now = time.perf_counter()
-            if now >= next_progress:
-                rate = (lp.step - last_progress_step) / max(now - last_progress_wall, 1e-9)
-                left = (c.time.end - lp.t) / max(dt, 1e-300) / max(rate, 1e-9)
-                log(
-                    comm,
-                    f"t = {lp.t:.4f} / {c.time.end:g} s  dt = {dt:.3e} s ({self.dt_limit})  "
-                    f"step {lp.step}  "
-                    f"{rate:.1f} steps/s  ~{_fmt_seconds(left)} left  "
-                    f"(KSP {res.solve.iterations} its)",
-                )
-                next_progress = now + c.output.progress_interval
-                last_progress_step, last_progress_wall = lp.step, now
+            wall = time.perf_counter() - t_start
+            self.record(wall)
+            self.checkpoints(self, wall)
+            self.progress(self, res)
         return lp
 
-    def _maybe_checkpoint(self, ck_dt: float, ck_wall: float) -> None:
-        """Write a checkpoint when one is due or a signal asked to stop, at the next step
-        that is a multiple of ALIGN_STEPS (collective: the decision uses only all-reduced
-        or identical values); then stop if asked."""
-        lp = self.loop
-        eps = 1e-9 * max(self.case.time.end, 1.0)
-        at_end = lp.t >= self.case.time.end * (1 - 1e-12)
-        due = (lp.t >= lp.next_checkpoint - eps and not at_end) or self.wall_checkpoint_due
-        if not (due or self.stop_requested) or lp.step % ALIGN_STEPS != 0:
-            return
-        if self.checkpoint_writer is None:
-            if self.stop_requested:
-                raise RunStopped(self.stop_signal, "none (no output directory)")
-            return
-        while lp.next_checkpoint <= lp.t + eps:
-            lp.next_checkpoint += ck_dt if ck_dt > 0 else math.inf
-        t0 = time.perf_counter()
-        written: list[str] = []
-        self._guarded("checkpoint", lambda: written.append(self.checkpoint_writer(self)))
-        path = written[0]
-        self.stepper.timers.add("checkpoint", t0)
-        if ck_wall > 0:
-            self._next_wall_checkpoint = time.perf_counter() + ck_wall
-        self.wall_checkpoint_due = False
-        if self.stop_requested:
-            raise RunStopped(self.stop_signal, path)
-
-    def _check_energy(self, row: dict[str, float | int]) -> None:
-        """Stop with energy_growth if KE + PE rose without a source (same on every rank);
-        a case with inflows has one, and is not checked."""
-        e = float(row["kinetic_energy"]) + float(row["potential_energy"])
-        lp = self.loop
-        if lp.energy0 is None:
-            lp.energy0 = e
-        lp.ke_max = max(lp.ke_max, float(row["kinetic_energy"]))
-        scale = energy_scale(lp.energy0, lp.ke_max)
-        if self.boundary.inflows:
-            return  # an inflow is an energy source (kinetic, potential and pressure work)
-        if energy_growth_exceeds(lp.energy0, e, scale):
-            raise SimulationError(
-                "energy_growth",
-                f"total energy {e:.6g} J/m rose above its initial {lp.energy0:.6g} J/m by "
-                f"{energy_growth(lp.energy0, e, scale):.1%} of the energy scale (limit "
-                f"{ENERGY_GROWTH_LIMIT:.0%}) at t = {lp.t:.6g} s: a numerical instability; "
-                "reduce time.cfl or time.dt",
-            )
+    def record(self, wall_elapsed: float) -> None:
+        """The simulated-time handlers that are due: a time-series row, then a snapshot
+        (collective)."""
+        self.timeseries(self, wall_elapsed)
+        self.snapshots(self, wall_elapsed)
 
     def advance(self) -> StepResult:
         """One step with the chosen dt, the loop bookkeeping, the health all-reduce and the
@@ -679,7 +495,7 @@ class Simulation:
             self.solver.fresh_setup_next = True
         self.boundary.set_step(lp.t, dt)
         # the smallest particle distance is computed only for a time-series row
-        res = self.take_step(dt, want_min_distance=self.timeseries_due(lp.t + dt))
+        res = self.take_step(dt, want_min_distance=self.timeseries.due(self, lp.t + dt))
         if self.boundary.inflows:
             t0 = time.perf_counter()
             self.inject(lp.t, lp.t + dt)
@@ -714,69 +530,6 @@ class Simulation:
         lp.last_dt = dt
         return res
 
-    def timeseries_due(self, t: float) -> bool:
-        """Whether a time-series row is due at simulated time t (s)."""
-        eps = 1e-9 * max(self.case.time.end, 1.0)
-        return t >= self.loop.next_timeseries - eps or t >= self.case.time.end * (1 - 1e-12)
-
-    def advance_timeseries_clock(self) -> None:
-        """The next time-series row's time: past the present time (after a row)."""
-        lp, eps = self.loop, 1e-9 * max(self.case.time.end, 1.0)
-        while lp.next_timeseries <= lp.t + eps:
-            lp.next_timeseries += self.case.output.timeseries_interval
-
-    def _record(self, out: object | None, wall: float, snap_dt: float) -> None:
-        """Run the simulated-time handlers that are due (collective)."""
-        lp = self.loop
-        eps = 1e-9 * max(self.case.time.end, 1.0)
-        at_end = lp.t >= self.case.time.end * (1 - 1e-12)
-        timers = self.stepper.timers
-        t0 = time.perf_counter()
-        if self.timeseries_due(lp.t):
-            g = self.grid
-            state = g.local_view(g.state_local, N_STATE_FIELDS)
-            oc = g.owned_cells
-            gi0, gj0 = g.origin
-            lp.max_div = (
-                max_divergence(state, gi0, gj0, oc.i0, oc.i1, oc.j0, oc.j1, g.h) if lp.step else 0.0
-            )
-            row = self.diagnostics_row(wall)
-            self.last_row = row
-            self._check_energy(row)
-            if out is not None:
-                self._guarded("time series", lambda: out.append_timeseries(row))
-            self.advance_timeseries_clock()
-            t0 = timers.add("diagnostics", t0)
-        if out is not None and snap_dt > 0 and (lp.t >= lp.next_snapshot - eps or at_end):
-            parts, grid = self.snapshot_data()
-            if not self.case.output.particles:
-                parts = {}
-            if not self.case.output.grid:
-                grid = {}
-            self._guarded(f"snapshot {lp.snapshot_index}", lambda: out.write_snapshot(
-                lp.snapshot_index, lp.t, lp.step, parts, grid))
-            timers.add("output", t0)
-            lp.snapshot_index += 1
-            while lp.next_snapshot <= lp.t + eps:
-                lp.next_snapshot += snap_dt
-
-    def _guarded(self, what: str, write: Callable[[], object]) -> None:
-        """Run an output `write` (collective); a failed write on any rank (disk full, the
-        directory gone) stops every rank with SimulationError("output_failed")."""
-        err = ""
-        try:
-            write()
-        except (OSError, RuntimeError) as e:
-            err = f"{type(e).__name__}: {e}"
-        errors = self.comm.allgather(err)
-        failed = [f"rank {r}: {m}" for r, m in enumerate(errors) if m]
-        if failed:
-            raise SimulationError(
-                "output_failed",
-                f"writing the {what} failed ({failed[0]}); the files written before stay "
-                "complete (snapshots and checkpoints are renamed only when whole)",
-            )
-
     def phase_times(self) -> dict[str, float]:
         """Wall time per phase (s), the maximum over ranks."""
         # the union over ranks, so that a phase one rank never timed cannot misalign the
@@ -790,17 +543,6 @@ class Simulation:
         """Free PETSc objects (collective)."""
         self.solver.destroy()
         self.grid.destroy()
-
-
-def _fmt_seconds(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(s)
-    if s >= 3600:
-        return f"{s // 3600}h{(s % 3600) // 60:02d}m"
-    if s >= 60:
-        return f"{s // 60}m{s % 60:02d}s"
-    return f"{s}s"
 
 
 def run_dir_default(case: Case) -> Path:

@@ -193,8 +193,8 @@ def _advance(sim: Any, steps: int, its: list[int],
         if lp.t >= end * (1 - 1e-12):
             break
         res = sim.advance()
-        if sim.timeseries_due(lp.t):  # the row is not written, but its cost is paid
-            sim.advance_timeseries_clock()
+        if sim.timeseries.due(sim, lp.t):  # the row is not written, but its cost is paid
+            sim.timeseries.advance_clock(sim)
         its.append(int(res.solve.iterations))
         if solved is not None:
             solved.append((int(res.solve.unknowns), bool(res.solve.rebuilt)))

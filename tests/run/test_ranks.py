@@ -12,6 +12,7 @@ from helpers import ROOT, THROUGH, advance, assert_same_particles, bit_reproduci
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case, parse_case
+from gimp_par.run.handlers import timeseries_row
 from gimp_par.run.simulation import Simulation
 
 # the coarse dam break with a band (tests/method/test_band.py's), the hydrostatic tank wider
@@ -81,7 +82,7 @@ def _run(case, comm: MPI.Comm, steps: int) -> tuple[Simulation, list[dict]]:
     rows = []
     for _ in range(steps):
         advance(sim, 1)
-        rows.append(sim.diagnostics_row(0.0))
+        rows.append(timeseries_row(sim, 0.0))
     return sim, rows
 
 
