@@ -1,15 +1,15 @@
-"""The tank's boundary faces: walls, open sides, inflow and outflow segments.
+"""The tank's boundary: walls, open sides, inflow and outflow segments, solid obstacles.
 
-Each side of the tank is a row of faces, one per cell along it. A face either
-prescribes the normal velocity (a wall: 0; an inflow segment: the inflow speed) or is
-open (pressure 0 on the boundary; particles whose centre crosses it leave the run). The
-kernels read two arrays indexed `[side, k]`, side 0 left, 1 right, 2 bottom, 3 top (the
-order of `case.SIDES`), k the cell index along the side (j on left/right, i on
-bottom/top):
+This module is the one owner of the boundary's encoding. Each side of the tank is a row
+of faces, one per cell along it. A face either prescribes the normal velocity (a wall: 0;
+an inflow segment: the inflow speed) or is open (pressure 0 on the boundary; particles
+whose centre crosses it leave the run). A no-slip side's walls also hold the tangential
+velocity at 0. Obstacles are rectangles of solid cells whose faces are walls (free-slip).
+The kernels see all of it as one `BoundaryArrays` (gimp_par/kernels/boundary.py: a
+named tuple numba takes as one argument, with the face kinds OPEN and PRESCRIBED).
 
-- `kind` (int64): 1 = the face prescribes its normal velocity, 0 = open;
-- `velocity` (float64, m/s): the prescribed face velocity, as the grid component
-  (u on the left and right sides, v on the bottom and top: positive along the axis).
+A new wall type is a row of WALL_ENCODING here, the schema's WALL_TYPES in config/case.py, and the
+kernels that act on what it prescribes.
 
 An inflow of speed U through a segment of length L brings in, between `start` and `stop`,
 the depth `D(t) = U (clip(t, start, stop) - start)` of fluid. Its particles enter in
@@ -29,16 +29,46 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gimp_par.config.case import SIDES, Port
+from gimp_par.config.case import SIDES, Case, Obstacle, Port
+from gimp_par.kernels.boundary import OPEN, PRESCRIBED, BoundaryArrays
+
+# the one encoding of the case's wall types: (kind of the side's faces, no-slip)
+WALL_ENCODING = {"free-slip": (PRESCRIBED, 0), "no-slip": (PRESCRIBED, 1), "open": (OPEN, 0)}
+
+
+def boundary_arrays(nxc: int, nyc: int, walls: tuple[str, str, str, str],
+                    obstacles: tuple[Obstacle, ...] = ()) -> BoundaryArrays:
+    """The arrays of a tank of nxc x nyc cells whose sides have the wall types `walls`
+    (left, right, bottom, top; keys of WALL_ENCODING), with solid `obstacles` and no
+    segments."""
+    for w in walls:
+        if w not in WALL_ENCODING:
+            raise ValueError(f"wall type {w!r}: expected one of {sorted(WALL_ENCODING)}")
+    sides = np.array([WALL_ENCODING[w][0] for w in walls], np.int64)
+    n = max(nxc, nyc)
+    return BoundaryArrays(
+        kind=np.repeat(sides[:, None], n, axis=1),
+        velocity=np.zeros((4, n)),
+        noslip=np.array([WALL_ENCODING[w][1] for w in walls], np.int64),
+        obstacles=np.array([[o.i0, o.i1, o.j0, o.j1] for o in obstacles],
+                           np.int64).reshape(-1, 4),
+        sides=sides,
+    )
 
 # inward normal of each side, as a sign along its axis (x for left/right, y for bottom/top)
 INWARD = (1.0, -1.0, 1.0, -1.0)
 
 
-def is_closed(kind: np.ndarray, nxc: int, nyc: int) -> bool:
-    """No boundary face is open (`kind` [side, k], 1 = prescribed velocity): the
-    pressure is then fixed only up to a constant."""
-    return bool(np.all(kind[:2, :nyc] == 1) and np.all(kind[2:, :nxc] == 1))
+def is_closed(bnd: BoundaryArrays, nxc: int, nyc: int) -> bool:
+    """No boundary face is open: the pressure is then fixed only up to a constant."""
+    kind = bnd.kind
+    return bool(np.all(kind[:2, :nyc] == PRESCRIBED) and np.all(kind[2:, :nxc] == PRESCRIBED))
+
+
+def moving_faces(bnd: BoundaryArrays, nxc: int, nyc: int) -> tuple[np.ndarray, np.ndarray]:
+    """(side, k) of the boundary faces that prescribe a nonzero velocity (inflows now)."""
+    n = max(nxc, nyc)
+    return np.nonzero((bnd.kind[:, :n] == PRESCRIBED) & (bnd.velocity[:, :n] != 0.0))
 
 
 @dataclass(frozen=True)
@@ -60,16 +90,19 @@ class Inflow:
 
 
 class Boundary:
-    """Face kinds and prescribed velocities of the four sides, and the inflow layers."""
+    """The tank's boundary (`arrays`, for the kernels) and the inflow layers.
 
-    def __init__(self, nxc: int, nyc: int, h: float, wall_flags: tuple[int, ...],
-                 ports: tuple[Port, ...], spacing: float, first_inflow_id: int) -> None:
+    `walls`: the wall types of the left, right, bottom and top sides (WALL_ENCODING);
+    `ports`: the inflow and outflow segments; `obstacles`: the solid rectangles.
+    """
+
+    def __init__(self, nxc: int, nyc: int, h: float, walls: tuple[str, str, str, str],
+                 ports: tuple[Port, ...], obstacles: tuple[Obstacle, ...], spacing: float,
+                 first_inflow_id: int) -> None:
         self.nxc, self.nyc, self.h, self.spacing = nxc, nyc, h, spacing
-        n = max(nxc, nyc)
-        self.kind = np.zeros((4, n), np.int64)
-        self.velocity = np.zeros((4, n))
-        for side in range(4):
-            self.kind[side, :] = wall_flags[side]
+        self.arrays = boundary_arrays(nxc, nyc, walls, obstacles)
+        # the arrays themselves: set_step updates the inflow faces' velocity in place
+        self.kind, self.velocity = self.arrays.kind, self.arrays.velocity
         self.first_inflow_id = first_inflow_id
         per_cell = round(h / spacing)
         inflows = []
@@ -77,9 +110,9 @@ class Boundary:
         for port in ports:
             side = SIDES.index(port.side)
             if port.kind == "outflow":
-                self.kind[side, port.k0:port.k1] = 0
+                self.kind[side, port.k0:port.k1] = OPEN
                 continue
-            self.kind[side, port.k0:port.k1] = 1
+            self.kind[side, port.k0:port.k1] = PRESCRIBED
             n_layer = (port.k1 - port.k0) * per_cell
             inflows.append(Inflow(side, port.k0, port.k1, port.speed, port.start, port.stop,
                                   n_layer, offset))
@@ -88,10 +121,18 @@ class Boundary:
         self.ids_per_layer = offset
         self.n_outflows = sum(p.kind == "outflow" for p in ports)
 
+    @classmethod
+    def from_case(cls, case: Case, first_inflow_id: int) -> Boundary:
+        """The boundary of a case; inflow ids start at `first_inflow_id`."""
+        w = case.tank.walls
+        return cls(case.nx_cells, case.ny_cells, case.grid.cell_size,
+                   (w.left, w.right, w.bottom, w.top), case.ports, case.obstacles,
+                   case.particles.spacing, first_inflow_id)
+
     @property
     def closed(self) -> bool:
         """No face is open: the pressure is fixed only up to a constant."""
-        return is_closed(self.kind, self.nxc, self.nyc)
+        return is_closed(self.arrays, self.nxc, self.nyc)
 
     @property
     def max_inflow_speed(self) -> float:

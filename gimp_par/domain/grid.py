@@ -23,6 +23,8 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from gimp_par.kernels.boundary import BoundaryArrays
+
 N_P2G_FIELDS = 5  # F_MU, F_PU, F_MV, F_PV, F_MC (design.md)
 N_STATE_FIELDS = 8  # S_UOLD .. S_MC (design.md)
 WALL_SIDES = ("left", "right", "bottom", "top")
@@ -46,10 +48,11 @@ class Box:
 class Grid:
     """The MAC grid of a tank `[0, nxc h] x [0, nyc h]`, split over the ranks of `comm`.
 
-    Parameters: `nxc, nyc` cells, cell size `h` (m), `wall_flags` 1 = wall (prescribed
-    zero normal velocity), 0 = open (p = 0 outside), in the order left, right, bottom,
-    top; `ghost_width` in cells (>= 2 for G2P). `ownership`: the cells per rank along x
-    and along y (a `len(x) x len(y)` process grid); default PETSc's even split.
+    Parameters: `nxc, nyc` cells, cell size `h` (m), `boundary` the tank's boundary as
+    the kernels see it (gimp_par/domain/boundary.py; shared, not copied: inflow faces
+    change in place); `ghost_width` in cells (>= 2 for G2P). `ownership`: the cells per
+    rank along x and along y (a `len(x) x len(y)` process grid); default PETSc's even
+    split.
     """
 
     def __init__(
@@ -58,7 +61,7 @@ class Grid:
         nxc: int,
         nyc: int,
         h: float,
-        wall_flags: tuple[int, int, int, int],
+        boundary: BoundaryArrays,
         ghost_width: int,
         ownership: tuple[list[int], list[int]] | None = None,
     ) -> None:
@@ -66,16 +69,8 @@ class Grid:
             raise ValueError("ghost_width must be >= 2 for the uGIMP supports")
         self.comm = comm
         self.nxc, self.nyc, self.h = nxc, nyc, h
-        self.wall_flags = np.asarray(wall_flags, dtype=np.int64)
+        self.boundary = boundary
         self.ghost_width = ghost_width
-        # solid obstacles: rows [i0, i1, j0, j1) of cells (set by the simulation)
-        self.obstacles = np.zeros((0, 4), dtype=np.int64)
-        # boundary faces [side, k] (gimp_par/domain/boundary.py): kind 1 = prescribed normal
-        # velocity `bvel` (m/s), 0 = open; the simulation replaces them when the case has
-        # inflow or outflow segments
-        nb = max(nxc, nyc)
-        self.bkind = np.repeat(self.wall_flags[:, None], nb, axis=1)
-        self.bvel = np.zeros((4, nb))
         pcomm = PETSc.Comm(comm)
         layout: dict = {}
         if ownership is not None:

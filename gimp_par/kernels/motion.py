@@ -7,6 +7,8 @@ import math
 import numba as nb
 import numpy as np
 
+from gimp_par.kernels.boundary import PRESCRIBED, BoundaryArrays
+
 
 @nb.njit(cache=True)
 def _ramp(d: float, half_width: float, ramp_width: float, beta: float) -> float:
@@ -24,21 +26,20 @@ def _ramp(d: float, half_width: float, ramp_width: float, beta: float) -> float:
 # helpers called per particle with array arguments are inlined (numba IR): a call costs
 # more than their work (the arrays' reference counts; 2.2x on P2G, kernels/gimp.py)
 @nb.njit(cache=True, inline="always")
-def side_faces(x: float, y: float, bkind: np.ndarray, lx: float, ly: float, h: float
+def side_faces(x: float, y: float, kind: np.ndarray, lx: float, ly: float, h: float
                ) -> tuple[int, int, int, int]:
-    """Kinds (1 = prescribed velocity, 0 = open; gimp_par/domain/boundary.py) of the left,
-    right, bottom and top boundary faces level with the point (x, y) (m)."""
+    """Kinds (PRESCRIBED or OPEN; kernels/boundary.py) of the left, right, bottom and top
+    boundary faces level with the point (x, y) (m); `kind` is BoundaryArrays.kind."""
     nx = int(lx / h + 0.5)
     ny = int(ly / h + 0.5)
     ki = min(max(int(x / h), 0), nx - 1)
     kj = min(max(int(y / h), 0), ny - 1)
-    return bkind[0, kj], bkind[1, kj], bkind[2, ki], bkind[3, ki]
+    return kind[0, kj], kind[1, kj], kind[2, ki], kind[3, ki]
 
 
 @nb.njit(cache=True, inline="always")
 def component_wall_distances(
-    x: float, y: float, bkind: np.ndarray, noslip: np.ndarray, lx: float, ly: float,
-    h: float,
+    x: float, y: float, bnd: BoundaryArrays, lx: float, ly: float, h: float,
 ) -> tuple[float, float]:
     """Distances (m) to the nearest wall that prescribes u, and the nearest that prescribes v.
 
@@ -48,20 +49,21 @@ def component_wall_distances(
     """
     du = np.inf
     dv = np.inf
-    walls = side_faces(x, y, bkind, lx, ly, h)
-    if walls[0] == 1:
+    walls = side_faces(x, y, bnd.kind, lx, ly, h)
+    noslip = bnd.noslip
+    if walls[0] == PRESCRIBED:
         du = min(du, x)
         if noslip[0] == 1:
             dv = min(dv, x)
-    if walls[1] == 1:
+    if walls[1] == PRESCRIBED:
         du = min(du, lx - x)
         if noslip[1] == 1:
             dv = min(dv, lx - x)
-    if walls[2] == 1:
+    if walls[2] == PRESCRIBED:
         dv = min(dv, y)
         if noslip[2] == 1:
             du = min(du, y)
-    if walls[3] == 1:
+    if walls[3] == PRESCRIBED:
         dv = min(dv, ly - y)
         if noslip[3] == 1:
             du = min(du, ly - y)
@@ -87,8 +89,7 @@ def blend_velocities(
     beta: float,
     half_width: float,
     ramp_width: float,
-    bkind: np.ndarray,
-    noslip: np.ndarray,
+    bnd: BoundaryArrays,
     lx: float,
     ly: float,
     h: float,
@@ -104,7 +105,7 @@ def blend_velocities(
             u[a] = u_mpm[a]
             v[a] = v_mpm[a]
             continue
-        du, dv = component_wall_distances(x[a], y[a], bkind, noslip, lx, ly, h)
+        du, dv = component_wall_distances(x[a], y[a], bnd, lx, ly, h)
         bu = _ramp(du, half_width, ramp_width, beta)
         bv = _ramp(dv, half_width, ramp_width, beta)
         rho = mass[a] / vol[a]
@@ -125,7 +126,7 @@ def advance_particles(
     n: int,
     dt: float,
     half_width: float,
-    bkind: np.ndarray,
+    bnd: BoundaryArrays,
     lx: float,
     ly: float,
     h: float,
@@ -135,7 +136,7 @@ def advance_particles(
     it with the midpoint correction of step.py). At a wall the particle's domain stays
     inside the tank and its velocity (u, v) into the wall is removed; a particle whose
     centre crosses an open face leaves the run (keep[a] = False). The boundary face level
-    with the new position decides (bkind, gimp_par/domain/boundary.py). Returns the number
+    with the new position decides (`bnd.kind`, kernels/boundary.py). Returns the number
     removed."""
     removed = 0
     for a in range(n):
@@ -147,30 +148,30 @@ def advance_particles(
             y[a] = ya
             keep[a] = True
             continue
-        walls = side_faces(xa, ya, bkind, lx, ly, h)
+        walls = side_faces(xa, ya, bnd.kind, lx, ly, h)
         if xa < half_width:
-            if walls[0] == 1:
+            if walls[0] == PRESCRIBED:
                 xa = half_width
                 if u[a] < 0.0:
                     u[a] = 0.0
             elif xa < 0.0:
                 k = False
         if xa > lx - half_width:
-            if walls[1] == 1:
+            if walls[1] == PRESCRIBED:
                 xa = lx - half_width
                 if u[a] > 0.0:
                     u[a] = 0.0
             elif xa > lx:
                 k = False
         if ya < half_width:
-            if walls[2] == 1:
+            if walls[2] == PRESCRIBED:
                 ya = half_width
                 if v[a] < 0.0:
                     v[a] = 0.0
             elif ya < 0.0:
                 k = False
         if ya > ly - half_width:
-            if walls[3] == 1:
+            if walls[3] == PRESCRIBED:
                 ya = ly - half_width
                 if v[a] > 0.0:
                     v[a] = 0.0

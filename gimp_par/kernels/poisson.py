@@ -8,7 +8,7 @@ cell c, with k_f = rho0 / rho_f on each face f of c that is an unknown,
 
 (p_nb = 0 and k_f doubled on an open-boundary face: p = 0 on the boundary itself;
 boundary faces that prescribe their velocity (walls: 0, inflow segments: the inflow
-speed; `bkind`/`bvel`, gimp_par/domain/boundary.py) and obstacle faces are not unknowns), and
+speed; kernels/boundary.py) and obstacle faces are not unknowns), and
 afterwards
 v_f = v*_f - dt / rho_f * (G p)_f. Face arrays are local ghosted `[jl, il]` arrays
 (design.md); a face's density is the P2G mass density with the light-phase floor.
@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
+from gimp_par.kernels.boundary import OPEN, PRESCRIBED, BoundaryArrays
 
 # P2G fields
 F_MU, F_PU, F_MV, F_PV, F_MC = 0, 1, 2, 3, 4
@@ -58,7 +60,7 @@ def v_face_solid(i: int, j: int, obstacles: np.ndarray) -> bool:
 
 
 # A face prescribes its velocity (it is a wall or an inflow) when it lies on a side whose
-# boundary face there has kind 1 (the velocity is that face's bvel), or when it touches an
+# boundary face there is PRESCRIBED (the velocity is that face's), or when it touches an
 # obstacle (velocity 0). face_velocities and project test this inline, per face: as a
 # numba helper (tried: a (bool, float) result, a float with NaN for "no", inline="always")
 # it cost 7-10x the rest of their loops; inline, with the obstacle test hoisted, it is free.
@@ -84,10 +86,7 @@ def face_velocities(
     gx: float,
     gy: float,
     nu: float,
-    bkind: np.ndarray,
-    bvel: np.ndarray,
-    noslip: np.ndarray,
-    obstacles: np.ndarray,
+    bnd: BoundaryArrays,
     faces: np.ndarray,
     jl0: int = 0,
     jl1: int = -1,
@@ -97,14 +96,13 @@ def face_velocities(
     """Face densities, velocities after P2G and intermediate velocities v* (local array),
     on the local nodes `[jl0, jl1) x [il0, il1)` (-1: to the end of the array).
 
-    obstacles: (n, 4) int64 rows [i0, i1, j0, j1) of solid cells; their faces are walls.
-
     acc: summed P2G fields (gny, gnx, 5); prev: last step's state (gny, gnx, 8), whose
     S_UNEW/S_VNEW keep the light phase's velocity (air memory); air_mass = rho_min h^2
-    (kg per unit depth); nu kinematic viscosity (m^2/s, 0 = not modelled); bkind/bvel:
-    the boundary faces (gimp_par/domain/boundary.py); noslip: flags for left, right, bottom,
-    top. Writes `faces` (gny, gnx, N_FACE_FIELDS).
+    (kg per unit depth); nu kinematic viscosity (m^2/s, 0 = not modelled); bnd: the
+    boundary (kernels/boundary.py; its obstacles' faces are walls). Writes `faces` (gny,
+    gnx, N_FACE_FIELDS).
     """
+    bkind, bvel, noslip, obstacles = bnd.kind, bnd.velocity, bnd.noslip, bnd.obstacles
     gny, gnx = acc.shape[0], acc.shape[1]
     h2 = h * h
     has_obstacles = obstacles.shape[0] > 0
@@ -121,10 +119,10 @@ def face_velocities(
                 # prescribed u face (rule above the kernels; inline on purpose)
                 wall = False
                 u_wall = 0.0
-                if i == 0 and bkind[0, j] == 1:
+                if i == 0 and bkind[0, j] == PRESCRIBED:
                     wall = True
                     u_wall = bvel[0, j]
-                elif i == nxc and bkind[1, j] == 1:
+                elif i == nxc and bkind[1, j] == PRESCRIBED:
                     wall = True
                     u_wall = bvel[1, j]
                 elif has_obstacles:
@@ -146,7 +144,7 @@ def face_velocities(
                         uc = u_old
                         if i + 1 > nxc:
                             ue = uc
-                        elif i + 1 == nxc and bkind[1, j] == 1:
+                        elif i + 1 == nxc and bkind[1, j] == PRESCRIBED:
                             ue = bvel[1, j]
                         elif has_obstacles and u_face_solid(i + 1, j, obstacles):
                             ue = 0.0
@@ -154,7 +152,7 @@ def face_velocities(
                             ue = prev_mix(acc, prev, jl, il + 1, F_MU, F_PU, S_UNEW, air_mass)
                         if i == 0:
                             uw = uc
-                        elif i - 1 == 0 and bkind[0, j] == 1:
+                        elif i - 1 == 0 and bkind[0, j] == PRESCRIBED:
                             uw = bvel[0, j]
                         elif has_obstacles and u_face_solid(i - 1, j, obstacles):
                             uw = 0.0
@@ -186,10 +184,10 @@ def face_velocities(
                 # prescribed v face (rule above the kernels; inline on purpose)
                 wall = False
                 v_wall = 0.0
-                if j == 0 and bkind[2, i] == 1:
+                if j == 0 and bkind[2, i] == PRESCRIBED:
                     wall = True
                     v_wall = bvel[2, i]
-                elif j == nyc and bkind[3, i] == 1:
+                elif j == nyc and bkind[3, i] == PRESCRIBED:
                     wall = True
                     v_wall = bvel[3, i]
                 elif has_obstacles:
@@ -207,7 +205,7 @@ def face_velocities(
                         vc = v_old
                         if j + 1 > nyc:
                             vn = vc
-                        elif j + 1 == nyc and bkind[3, i] == 1:
+                        elif j + 1 == nyc and bkind[3, i] == PRESCRIBED:
                             vn = bvel[3, i]
                         elif has_obstacles and v_face_solid(i, j + 1, obstacles):
                             vn = 0.0
@@ -215,7 +213,7 @@ def face_velocities(
                             vn = prev_mix(acc, prev, jl + 1, il, F_MV, F_PV, S_VNEW, air_mass)
                         if j == 0:
                             v_s = vc
-                        elif j - 1 == 0 and bkind[2, i] == 1:
+                        elif j - 1 == 0 and bkind[2, i] == PRESCRIBED:
                             v_s = bvel[2, i]
                         elif has_obstacles and v_face_solid(i, j - 1, obstacles):
                             v_s = 0.0
@@ -269,8 +267,7 @@ def assemble(
     h: float,
     dt: float,
     rho0: float,
-    bkind: np.ndarray,
-    obstacles: np.ndarray,
+    bnd: BoundaryArrays,
     banded: bool,
     eps_rho: float,
     ref: float,
@@ -290,6 +287,7 @@ def assemble(
     (the pattern of `pressure._build_block`). Returns the number of listed cells that are
     flagged held (0 unless the list and the flags disagree).
     """
+    bkind, obstacles = bnd.kind, bnd.obstacles
     pos = 0
     wrong = 0
     scale = rho0 * h / dt
@@ -342,7 +340,7 @@ def assemble(
         # south
         if j > 0:
             diag += ks
-        elif bkind[2, i] == 0:  # open boundary face: p = 0 on the boundary, k doubled
+        elif bkind[2, i] == OPEN:  # open boundary face: p = 0 on the boundary, k doubled
             diag += 2.0 * ks
         if has_s:
             values[pos] = -ks
@@ -350,7 +348,7 @@ def assemble(
         # west
         if i > 0:
             diag += kw
-        elif bkind[0, j] == 0:
+        elif bkind[0, j] == OPEN:
             diag += 2.0 * kw
         if has_w:
             values[pos] = -kw
@@ -360,7 +358,7 @@ def assemble(
         # east
         if i < nxc - 1:
             diag += ke
-        elif bkind[1, j] == 0:
+        elif bkind[1, j] == OPEN:
             diag += 2.0 * ke
         if has_e:
             values[pos] = -ke
@@ -368,7 +366,7 @@ def assemble(
         # north
         if j < nyc - 1:
             diag += kn
-        elif bkind[3, i] == 0:
+        elif bkind[3, i] == OPEN:
             diag += 2.0 * kn
         if has_n:
             values[pos] = -kn
@@ -405,9 +403,7 @@ def project(
     nyc: int,
     h: float,
     dt: float,
-    bkind: np.ndarray,
-    bvel: np.ndarray,
-    obstacles: np.ndarray,
+    bnd: BoundaryArrays,
     banded: bool,
     state: np.ndarray,
 ) -> None:
@@ -419,6 +415,7 @@ def project(
     the light phase at rest (so a face the steps between band builds skip keeps what the
     build's pass gave it: test_band.py).
     """
+    bkind, bvel, obstacles = bnd.kind, bnd.velocity, bnd.obstacles
     has_obstacles = obstacles.shape[0] > 0
     for j in range(nj0, nj1):
         jl = j - gj0
@@ -431,10 +428,10 @@ def project(
                 wall = False
                 u_wall = 0.0
                 uold = faces[jl, il, FA_UOLD]
-                if i == 0 and bkind[0, j] == 1:
+                if i == 0 and bkind[0, j] == PRESCRIBED:
                     wall = True
                     u_wall = bvel[0, j]
-                elif i == nxc and bkind[1, j] == 1:
+                elif i == nxc and bkind[1, j] == PRESCRIBED:
                     wall = True
                     u_wall = bvel[1, j]
                 elif has_obstacles:
@@ -466,10 +463,10 @@ def project(
                 wall = False
                 v_wall = 0.0
                 vold = faces[jl, il, FA_VOLD]
-                if j == 0 and bkind[2, i] == 1:
+                if j == 0 and bkind[2, i] == PRESCRIBED:
                     wall = True
                     v_wall = bvel[2, i]
-                elif j == nyc and bkind[3, i] == 1:
+                elif j == nyc and bkind[3, i] == PRESCRIBED:
                     wall = True
                     v_wall = bvel[3, i]
                 elif has_obstacles:

@@ -17,6 +17,7 @@ import numba
 import numpy as np
 
 # State field indices of docs/design.md: S_P = 6 cell pressure (Pa), S_MC = 7 cell mass
+from gimp_par.kernels.boundary import OPEN
 from gimp_par.kernels.gimp import S_MC, S_P
 from gimp_par.kernels.motion import side_faces
 
@@ -341,7 +342,7 @@ def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
 
 @numba.njit(**_SCALAR)
 def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0, y0,
-                          ncx, ncy, cell_start, bkind, lx, ly, h, rho0, gx, gy,
+                          ncx, ncy, cell_start, bnd, lx, ly, h, rho0, gx, gy,
                           want_min, acc_x, acc_y, out_gx, out_gy):
     """SPH pressure gradient (Pa/m), METHOD.md eq. 7, for the owned particles.
 
@@ -352,9 +353,8 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
     gather_by_bin); order[k] < n_own marks an owned particle. Each pair of real
     particles is evaluated once (the term is antisymmetric but for its volume factor):
     a bin meets itself, its east neighbour and the three bins above it, and the sums
-    gather in acc_x, acc_y (scratch, length >= n_all, in the sorted order). bkind
-    (int64[4, n]: boundary faces of the left, right, bottom, top sides, 1 = prescribed
-    velocity; gimp_par/domain/boundary.py) at x = 0, lx, y = 0, ly (m), faces of side h: each
+    gather in acc_x, acc_y (scratch, length >= n_all, in the sorted order). bnd: the
+    boundary (kernels/boundary.py), whose faces of side h lie at x = 0, lx, y = 0, ly (m): each
     wall (the face level with a) within the radius of a adds the mirror images b' of
     all particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0
     in kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
@@ -432,23 +432,23 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
                     dmin2 = rr
         if not (xa >= radius and lx - xa >= radius and ya >= radius
                 and ly - ya >= radius):
-            walls = side_faces(xa, ya, bkind, lx, ly, h)
+            walls = side_faces(xa, ya, bnd.kind, lx, ly, h)
             # images: per axis 0 = none, 1 = low wall (x=0 / y=0), 2 = high wall (lx /
             # ly); every combination of reachable walls, one reflection per axis at most
             # (corners give the doubly reflected images)
             for kx in range(3):
-                if kx == 1 and not (walls[0] != 0 and xa < radius):
+                if kx == 1 and not (walls[0] != OPEN and xa < radius):
                     continue
-                if kx == 2 and not (walls[1] != 0 and lx - xa < radius):
+                if kx == 2 and not (walls[1] != OPEN and lx - xa < radius):
                     continue
                 mx = 1.0 if kx == 0 else -1.0
                 cx = 2.0 * lx if kx == 2 else 0.0
                 for ky in range(3):
                     if kx == 0 and ky == 0:
                         continue
-                    if ky == 1 and not (walls[2] != 0 and ya < radius):
+                    if ky == 1 and not (walls[2] != OPEN and ya < radius):
                         continue
-                    if ky == 2 and not (walls[3] != 0 and ly - ya < radius):
+                    if ky == 2 and not (walls[3] != OPEN and ly - ya < radius):
                         continue
                     my = 1.0 if ky == 0 else -1.0
                     cy = 2.0 * ly if ky == 2 else 0.0

@@ -32,6 +32,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from gimp_par.domain.boundary import moving_faces
 from gimp_par.domain.grid import Box, Grid
 from gimp_par.errors import CaseError
 from gimp_par.kernels import band as kband
@@ -84,8 +85,7 @@ class PressureBand:
         gi0, gj0 = g.origin
         mc = acc[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, F_MC]
         np.greater(mc, 0.0, out=self._mass, casting="unsafe")
-        moving = np.nonzero((g.bkind[:, :max(g.nxc, g.nyc)] == 1)
-                            & (g.bvel[:, :max(g.nxc, g.nyc)] != 0.0))
+        moving = moving_faces(g.boundary, g.nxc, g.nyc)
         for side, k in zip(*moving, strict=True):
             i, j = {0: (0, k), 1: (g.nxc - 1, k), 2: (k, 0), 3: (k, g.nyc - 1)}[int(side)]
             if oc.i0 <= i < oc.i1 and oc.j0 <= j < oc.j1:

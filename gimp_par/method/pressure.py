@@ -126,7 +126,7 @@ def choose_solver(case: Case, grid: Grid, x: np.ndarray, y: np.ndarray) -> tuple
     comm, size = grid.comm, grid.comm.Get_size()
     d = case.method.pressure_band
     gamg, direct = GAMG.name, DIRECT.name
-    if DIRECT.closed_tank and is_closed(grid.bkind, grid.nxc, grid.nyc):
+    if DIRECT.closed_tank and is_closed(grid.boundary, grid.nxc, grid.nyc):
         return gamg, "a closed tank: the direct solve needs an open side"
     if size > AUTO_DIRECT_MAX_RANKS:
         return gamg, f"{size} ranks > {AUTO_DIRECT_MAX_RANKS}"
@@ -294,7 +294,7 @@ class PressureSolver:
             rows, cols = self._coo_pattern()
             self.A.setPreallocationCOO(rows, cols)
             self.values = np.zeros(cols.size)
-            if is_closed(grid.bkind, grid.nxc, grid.nyc):
+            if is_closed(grid.boundary, grid.nxc, grid.nyc):
                 self.nullspace = PETSc.NullSpace().create(constant=True,
                                                           comm=self.A.getComm())
                 self.A.setNullSpace(self.nullspace)
@@ -340,7 +340,6 @@ class PressureSolver:
         gravity: tuple[float, float],
         air_mass: float,
         nu: float,
-        noslip: np.ndarray,
     ) -> np.ndarray:
         """Face densities and velocities v^n, v* on the local ghosted region (with a band:
         between builds, only on the faces of its active box)."""
@@ -361,10 +360,7 @@ class PressureSolver:
             gravity[0],
             gravity[1],
             nu,
-            g.bkind,
-            g.bvel,
-            noslip,
-            g.obstacles,
+            g.boundary,
             self.faces,
             nodes.j0 - gj0,
             nodes.j1 - gj0,
@@ -438,7 +434,7 @@ class PressureSolver:
             rhs = self._rhs if self.replicated else blk["b"].getArray()
             wrong = poisson.assemble(
                 self.faces, gi0, gj0, *self._band_cells, g.nxc, g.nyc, g.h, dt, self.rho0,
-                g.bkind, g.obstacles, True, *self.light, values, rhs)
+                g.boundary, True, *self.light, values, rhs)
             if wrong:
                 raise AssertionError(f"{wrong} cells of the band's block are flagged held")
             if self.replicated:
@@ -458,7 +454,7 @@ class PressureSolver:
                                         ASSEMBLY_FIELDS)
             gi0, gj0 = self._face_origin
         poisson.assemble(faces, gi0, gj0, *self._cells, g.nxc, g.nyc, g.h, dt, self.rho0,
-                         g.bkind, g.obstacles, False, *self.light, self.values,
+                         g.boundary, False, *self.light, self.values,
                          self.b.getArray())
         self.A.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
         if self.nullspace is not None:
@@ -747,9 +743,7 @@ class PressureSolver:
             g.nyc,
             g.h,
             dt,
-            g.bkind,
-            g.bvel,
-            g.obstacles,
+            g.boundary,
             self.band is not None,
             state,
         )

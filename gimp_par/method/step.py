@@ -26,6 +26,7 @@ from mpi4py import MPI
 from gimp_par.domain.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
 from gimp_par.domain.particles import Exchanger, Particles
 from gimp_par.kernels import gimp, poisson, sph
+from gimp_par.kernels.boundary import OPEN
 from gimp_par.kernels.motion import advance_particles, blend_velocities, keep_out_of_obstacles
 from gimp_par.method.pressure import PressureSolver, SolveStats
 
@@ -44,7 +45,6 @@ class Physics:
     fit_radius: float  # m: the least-squares particle pressure's radius
     air_density_ratio: float
     wall_beta_width: float  # m
-    noslip: tuple[int, int, int, int]
     sph_velocity_base: str = "grid"  # "grid" or "particle" (docs/method.md section 6)
     scheme: str = "rate"  # "rate" or "paper": how alpha acts in time (flip_fraction)
 
@@ -97,7 +97,7 @@ class Stepper:
         self.timers = Timers()
         self.half_width = 0.5 * physics.spacing
         # obstacle rectangles in m (x0, x1, y0, y1), once: the grid's are in cells
-        self.obstacle_rects = grid.obstacles.astype(np.float64) * grid.h
+        self.obstacle_rects = grid.boundary.obstacles.astype(np.float64) * grid.h
         self._work: dict[str, np.ndarray] = {}
         g = grid
         # SPH cell list covering the ghosted region plus the radius, bins of side r (at
@@ -110,7 +110,6 @@ class Stepper:
         self.nbins = (math.ceil((gx1 - gx0) / self.bin), math.ceil((gy1 - gy0) / self.bin))
         self.cell_start = np.zeros(self.nbins[0] * self.nbins[1] + 1, np.int64)
         self.air_mass = physics.air_density_ratio * physics.rho0 * g.h * g.h
-        self.noslip = np.asarray(physics.noslip, np.int64)
         self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
         self.clip_negative = True
         self.light_ref = light_phase_reference(g, physics.gravity)
@@ -216,7 +215,6 @@ class Stepper:
             ph.gravity,
             self.air_mass,
             ph.nu if ph.has_viscosity else 0.0,
-            self.noslip,
         )
         self.solver.assemble(dt)
         t0 = T.add("assembly", t0)
@@ -301,7 +299,7 @@ class Stepper:
                 self.nbins[0],
                 self.nbins[1],
                 self.cell_start,
-                g.bkind,
+                g.boundary,
                 lx,
                 ly,
                 g.h,
@@ -345,8 +343,7 @@ class Stepper:
             ph.beta if ph.has_sph else 1.0,
             self.half_width,
             ph.wall_beta_width,
-            g.bkind,
-            self.noslip,
+            g.boundary,
             lx,
             ly,
             g.h,
@@ -357,10 +354,10 @@ class Stepper:
             mu, mv, far = self.move_velocity(state, dt_move, pic_u, pic_v)
             bad += far
         removed = advance_particles(
-            p.x, p.y, p.u, p.v, mu, mv, n, dt_move, self.half_width, g.bkind, lx, ly, g.h,
+            p.x, p.y, p.u, p.v, mu, mv, n, dt_move, self.half_width, g.boundary, lx, ly, g.h,
             keep
         )
-        if g.obstacles.shape[0]:
+        if g.boundary.obstacles.shape[0]:
             keep_out_of_obstacles(p.x, p.y, p.u, p.v, n, self.half_width, self.obstacle_rects)
         if removed:
             p.keep(keep.copy())
@@ -433,7 +430,7 @@ def light_phase_reference(grid: Grid, gravity: tuple[float, float]) -> float | N
     pot = []
     for side in range(4):
         n = grid.nyc if side < 2 else grid.nxc
-        for k in np.flatnonzero(grid.bkind[side, :n] == 0):
+        for k in np.flatnonzero(grid.boundary.kind[side, :n] == OPEN):
             for e in (k * h, (k + 1) * h):
                 cx, cy = {0: (0.0, e), 1: (lx, e), 2: (e, 0.0), 3: (e, ly)}[side]
                 pot.append(-(gravity[0] * cx + gravity[1] * cy))

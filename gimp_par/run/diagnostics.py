@@ -20,6 +20,7 @@ import numba as nb
 import numpy as np
 from mpi4py import MPI
 
+from gimp_par.kernels.boundary import OPEN
 from gimp_par.kernels.gimp import S_MC, S_P
 
 
@@ -133,13 +134,13 @@ def mass_spread(
     nxc: int,
     nyc: int,
     full_mass: float,
-    wall_flags: np.ndarray,
+    side_kinds: np.ndarray,
 ) -> tuple[float, int, float]:
     """Over the interior cells (global): the spread std/mean of the cell mass, their
     number, and their mean density relative to the fluid's, mean mass / full_mass
     (1 = the fluid's own density; a drift is compression or expansion of the
-    particles)."""
-    open_sides = (1 - np.asarray(wall_flags)).astype(np.int64)
+    particles). side_kinds: the kind of each side's wall type (BoundaryArrays.sides)."""
+    open_sides = (np.asarray(side_kinds) == OPEN).astype(np.int64)
     cnt, s1, s2 = _interior_mass_moments(
         state, origin[0], origin[1], *owned, nxc, nyc, 0.05 * full_mass, open_sides, 2
     )
@@ -172,7 +173,7 @@ def _axis_weights(f: float, n: int, h: float, kind_lo: int, kind_hi: int
     i1, i2 = (0, 1) if lo else (n - 1, n - 2)
     d1 = 0.5 * h if lo else -0.5 * h  # first centre's offset from the side (m)
     r = min(max(2.0 * ((f + 0.5) if lo else (n - 0.5 - f)), 0.0), 1.0)  # probe offset / d1
-    if (kind_lo if lo else kind_hi) == 0:  # open: p = 0 on the side
+    if (kind_lo if lo else kind_hi) == OPEN:  # open: p = 0 on the side
         return [(i1, r)], 0.0
     if n == 1:
         return [(i1, 1.0)], (r - 1.0) * d1
@@ -199,8 +200,8 @@ def probe_pressures(
     Bilinear interpolation of the cell-centre pressure between centres; a coordinate
     within half a cell of a side is extrapolated to the point along that side's normal
     (`_axis_weights`), so a probe on a wall reads the wall pressure. The side's kind is
-    that of its boundary face next to the probe (`bkind[side, k]`: 1 prescribes the normal
-    velocity, 0 open). The density of the momentum balance is the probe cell's
+    that of its boundary face next to the probe (`bkind[side, k]`: BoundaryArrays.kind,
+    PRESCRIBED or OPEN). The density of the momentum balance is the probe cell's
     `max(m_c / h^2, rho_floor)` (kg/m^3). The rank owning the probe's cell computes it.
     """
     vals = np.zeros(len(probes))

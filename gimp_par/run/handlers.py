@@ -82,7 +82,7 @@ def timeseries_row(sim: Simulation, wall_elapsed: float) -> dict[str, float | in
     oc = g.owned_cells
     owned = (oc.i0, oc.i1, oc.j0, oc.j1)
     spread, n_int, density = diag.mass_spread(
-        comm, state, g.origin, owned, g.nxc, g.nyc, c.fluid.density * g.h**2, g.wall_flags
+        comm, state, g.origin, owned, g.nxc, g.nyc, c.fluid.density * g.h**2, g.boundary.sides
     )
     md = comm.allreduce(lp.min_distance, op=MPI.MIN)
     mdiv = comm.allreduce(lp.max_div, op=MPI.MAX)
@@ -119,7 +119,7 @@ def timeseries_row(sim: Simulation, wall_elapsed: float) -> dict[str, float | in
     if c.probes:
         probes = [(pr.name, pr.x, pr.y) for pr in c.probes]
         vals = diag.probe_pressures(
-            comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc, bkind=g.bkind,
+            comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc, bkind=g.boundary.kind,
             gravity=c.physics.gravity,
             rho_floor=c.method.air_density_ratio * c.fluid.density)
         row.update({f"p_{k}": v for k, v in vals.items()})

@@ -48,7 +48,6 @@ from gimp_par.method.step import (
 from gimp_par.run.handlers import Checkpoints, Progress, Snapshots, TimeSeries, log
 from gimp_par.run.health import HEALTH_SLOTS, HealthSlot
 
-WALL_CODES = {"free-slip": 1, "no-slip": 1, "open": 0}
 # Every ALIGN_STEPS steps the particles are sorted by cell and the pressure solver builds
 # its preconditioner from scratch; checkpoints are written only at these steps, so that a
 # restart begins exactly where the continuous run stands (no history elsewhere).
@@ -89,11 +88,8 @@ class Simulation:
         self.case, self.comm, self.output = case, comm, output
         h = case.grid.cell_size
         s = case.particles.spacing
-        walls = case.tank.walls
-        sides = (walls.left, walls.right, walls.bottom, walls.top)
         sph_radius = case.method.sph_radius * s
         fit_radius = case.method.pressure_fit_radius * h
-        self._wall_flags = tuple(WALL_CODES[w] for w in sides)
         self._ghost_width = ghost_width_for(h, max(sph_radius, fit_radius))
         blocks = [
             BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
@@ -101,8 +97,7 @@ class Simulation:
             for b in case.fluid.blocks
         ]
         # inflow ids continue after every id the seeding reserves (wavy blocks skip some)
-        self.boundary = Boundary(case.nx_cells, case.ny_cells, h, self._wall_flags,
-                                 case.ports, s, seeded_id_count(blocks, s))
+        self.boundary = Boundary.from_case(case, seeded_id_count(blocks, s))
         self.grid = self._make_grid(None)
         self._petsc_procs = self.grid.proc_sizes  # PETSc's process grid for this tank
         self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
@@ -128,7 +123,6 @@ class Simulation:
             fit_radius=fit_radius,
             air_density_ratio=case.method.air_density_ratio,
             wall_beta_width=case.method.wall_beta_width * h,
-            noslip=tuple(1 if w == "no-slip" else 0 for w in sides),
             sph_velocity_base=case.method.sph_velocity_base,
             scheme=case.method.scheme,
         )
@@ -163,15 +157,8 @@ class Simulation:
     # -- the rank layout (gimp_par/domain/balance.py) ------------------------------------------
     def _make_grid(self, ownership: tuple[list[int], list[int]] | None) -> Grid:
         case = self.case
-        grid = Grid(self.comm, case.nx_cells, case.ny_cells, case.grid.cell_size,
-                    self._wall_flags, self._ghost_width, ownership)
-        # the boundary's arrays, shared: set_step updates the inflow faces in place
-        grid.bkind, grid.bvel = self.boundary.kind, self.boundary.velocity
-        if case.obstacles:
-            grid.obstacles = np.array(
-                [[o.i0, o.i1, o.j0, o.j1] for o in case.obstacles], dtype=np.int64
-            )
-        return grid
+        return Grid(self.comm, case.nx_cells, case.ny_cells, case.grid.cell_size,
+                    self.boundary.arrays, self._ghost_width, ownership)
 
     def _make_solvers(self) -> None:
         """The exchanger, pressure solver and stepper of `self.grid` (collective)."""

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from gimp_par.config.case import CaseError, parse_case
-from gimp_par.domain.boundary import Boundary
+from gimp_par.config.case import WALL_TYPES, CaseError, parse_case
+from gimp_par.domain.boundary import WALL_ENCODING, Boundary, boundary_arrays
+from gimp_par.kernels.boundary import OPEN, PRESCRIBED
 
 BASE = """
 name = "ports"
@@ -48,10 +49,7 @@ range = [0.0, 0.01]
 
 def make(ports: str = PORTS, top: str = "free-slip") -> Boundary:
     case = parse_case(BASE.format(top=top) + ports, "ports.toml")
-    walls = tuple(0 if w == "open" else 1 for w in (case.tank.walls.left,
-                  case.tank.walls.right, case.tank.walls.bottom, case.tank.walls.top))
-    return Boundary(case.nx_cells, case.ny_cells, case.grid.cell_size, walls, case.ports,
-                    case.particles.spacing, case.n_particles)
+    return Boundary.from_case(case, case.n_particles)
 
 
 def test_face_kinds_and_inflow_velocities() -> None:
@@ -152,3 +150,15 @@ def test_inflow_ids_follow_every_seeded_id_of_a_wavy_block() -> None:
     assert np.sum(gid >= first) == sim.loop.injected  # the seeded ids all lie below
     assert seeded_id_count([], 0.005) == 0
     sim.destroy()
+
+
+def test_every_wall_type_of_the_schema_has_one_encoding() -> None:
+    """domain/boundary.py encodes exactly the wall types the case schema accepts, and the
+    kernels' arrays follow it: no-slip only where the side is no-slip, open sides open."""
+    assert set(WALL_ENCODING) == set(WALL_TYPES)
+    bnd = boundary_arrays(6, 4, ("no-slip", "open", "free-slip", "open"))
+    assert bnd.noslip.tolist() == [1, 0, 0, 0]
+    assert bnd.sides.tolist() == [PRESCRIBED, OPEN, PRESCRIBED, OPEN]
+    assert np.all(bnd.kind[1] == OPEN) and np.all(bnd.kind[0] == PRESCRIBED)
+    with pytest.raises(ValueError, match="partial-slip"):
+        boundary_arrays(6, 4, ("partial-slip", "open", "open", "open"))

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from gimp_par.domain.boundary import boundary_arrays
 from gimp_par.domain.grid import N_P2G_FIELDS, Grid
 from gimp_par.domain.particles import FLOAT_FIELDS, BlockSeed, Exchanger, Particles, seed_blocks
 from gimp_par.kernels import gimp
 
 NXC, NYC, H = 24, 16, 0.01
-WALLS = (1, 1, 1, 0)
+WALLS = boundary_arrays(NXC, NYC, ("free-slip", "free-slip", "free-slip", "open"))
 
 
 def random_particles(grid: Grid, n: int, seed: int, half_width: float) -> Particles:

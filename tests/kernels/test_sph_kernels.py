@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from gimp_par.kernels import sph
+from gimp_par.kernels.boundary import BoundaryArrays
 
 RHO, G = 1000.0, 9.8
 
@@ -20,9 +21,11 @@ def lattice(nx, ny, s, x0=0.0, y0=0.0):
 
 
 def boundary_kinds(walls, lx, ly, h):
-    """The per-face boundary kinds of sides that are walls or open as a whole."""
+    """The boundary of sides that are walls or open as a whole (free-slip walls)."""
     n = max(round(lx / h), round(ly / h), 1)
-    return np.repeat(np.asarray(walls, np.int64)[:, None], n, axis=1)
+    sides = np.asarray(walls, np.int64)
+    return BoundaryArrays(np.repeat(sides[:, None], n, axis=1), np.zeros((4, n)),
+                          np.zeros(4, np.int64), np.zeros((0, 4), np.int64), sides)
 
 
 def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, -G),

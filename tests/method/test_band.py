@@ -86,7 +86,7 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
     full = st.solver
     for solver in (banded, full):
         solver.update_band(acc)
-        solver.compute_faces(acc, prev, dt, sim.physics.gravity, st.air_mass, 0.0, st.noslip)
+        solver.compute_faces(acc, prev, dt, sim.physics.gravity, st.air_mass, 0.0)
         solver.assemble(dt)
         solver.solve()
     assert banded.A.isSymmetric(1e-12)
@@ -161,7 +161,7 @@ def test_a_tank_without_mass_holds_every_cell(comm: MPI.Comm) -> None:
     prev = g.local_view(g.state_local, N_STATE_FIELDS)
     solver = st.solver
     solver.update_band(acc)
-    solver.compute_faces(acc, prev, 1e-3, sim.physics.gravity, st.air_mass, 0.0, st.noslip)
+    solver.compute_faces(acc, prev, 1e-3, sim.physics.gravity, st.air_mass, 0.0)
     solver.assemble(1e-3)
     stats = solver.solve()
     assert stats.unknowns == 0 and stats.iterations == 0 and stats.reason > 0

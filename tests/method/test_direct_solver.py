@@ -46,7 +46,7 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
             solver = PressureSolver(g, ph.rho0, even_split=even, band=band,
                                     light=light, solver=name)
             solver.update_band(acc)
-            solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0, st.noslip)
+            solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0)
             solver.assemble(dt)
             stats[name] = solver.solve()
             c = solver.owned_cells
