@@ -10,11 +10,12 @@ This module and `grid.py` are the only ones that move particle data between rank
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import numpy as np
 from mpi4py import MPI
 
+from gimp_par.config.case import Block
 from gimp_par.domain.grid import Grid
 from gimp_par.kernels.motion import compact, pack_near_box, particle_owners
 
@@ -22,31 +23,10 @@ FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol")
 INT_FIELDS = ("gid", "mat")
 GHOST_FIELDS = ("x", "y", "p", "vol")
 _TAG_COUNT, _TAG_FLOAT, _TAG_INT = 11, 12, 13
+MAT_FLUID = 0  # the material id of fluid particles (`mat`)
 
 
-@dataclass(frozen=True)
-class BlockSeed:
-    """A rectangular block of fluid: corners (m), initial velocity (m/s), material id."""
-
-    x0: float
-    x1: float
-    y0: float
-    y1: float
-    u: float = 0.0
-    v: float = 0.0
-    mat: int = 0
-    amplitude: float = 0.0  # m: wavy top y1 + amplitude cos(2 pi (x - x0) / wavelength + phase)
-    wavelength: float = 0.0  # m
-    phase: float = 0.0  # rad
-    omega: float = 0.0  # rad/s: rigid rotation about the block's centre
-    # 1/s: (du/dx, du/dy, dv/dx, dv/dy), a linear field about the block's centre
-    gradient: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-    # m/s: a Taylor-Green cell on [x0, x1] x [y0, y1], u = U sin(pi X / W) cos(pi Y / H),
-    # v = -U (H / W) cos(pi X / W) sin(pi Y / H), X = x - x0, Y = y - y0
-    taylor_green: float = 0.0
-
-
-def taylor_green_velocity(b: BlockSeed, x: np.ndarray, y: np.ndarray
+def taylor_green_velocity(b: Block, x: np.ndarray, y: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
     """The block's Taylor-Green field (m/s) at positions (m): zero normal velocity on the
     rectangle's sides, divergence-free."""
@@ -129,30 +109,22 @@ class Particles:
         return out
 
 
-def _lattice_box(b: BlockSeed, s: float) -> tuple[int, int, int, int]:
-    """Lattice columns [k0, k1) and rows [m0, m1) of a block's box, up to a wavy top's
-    crest: the range its global ids span."""
-    tol = 1e-9 * s
-    k0 = math.ceil((b.x0 + tol) / s - 0.5)
-    k1 = math.floor((b.x1 - tol) / s - 0.5) + 1
-    m0 = math.ceil((b.y0 + tol) / s - 0.5)
-    m1 = math.floor((b.y1 + b.amplitude - tol) / s - 0.5) + 1
-    return k0, k1, m0, m1
-
-
-def seeded_id_count(blocks: list[BlockSeed], spacing: float) -> int:
+def seeded_id_count(blocks: Sequence[Block], spacing: float) -> int:
     """The number of global ids seed_blocks reserves: every lattice point of each block's
     box (a wavy block's ids skip the points above its surface), so later ids (inflows)
     start here."""
     total = 0
     for b in blocks:
-        k0, k1, m0, m1 = _lattice_box(b, spacing)
+        k0, k1, m0, m1 = b.lattice_range(spacing)
         total += max(0, k1 - k0) * max(0, m1 - m0)
     return total
 
 
-def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: float) -> Particles:
-    """Particles on the lattice `((k + 1/2) s, (m + 1/2) s)` inside each block, this rank's cells.
+def seed_blocks(grid: Grid, blocks: Sequence[Block], spacing: float, density: float,
+                material: int = MAT_FLUID) -> Particles:
+    """Particles on the lattice `((k + 1/2) s, (m + 1/2) s)` inside each block (the case's
+    blocks: their lattice range and wavy top, config/case.py), this rank's cells, with
+    material id `material`.
 
     Global ids follow the block order, then rows, then columns, so they do not depend on
     the rank count. Mass = density * s^2 and volume = s^2 per unit depth.
@@ -161,9 +133,8 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
     box = grid.owned_cells
     parts = Particles()
     offset = 0
-    tol = 1e-9 * s
     for b in blocks:
-        k0, k1, m0, m1 = _lattice_box(b, s)
+        k0, k1, m0, m1 = b.lattice_range(s)
         nk, nm = max(0, k1 - k0), max(0, m1 - m0)
         # lattice columns/rows whose centres lie in this rank's cells
         kk = np.arange(k0, k1)
@@ -176,9 +147,7 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
             K, M = np.meshgrid(kin, min_)
             K, M = K.ravel(), M.ravel()
             if b.amplitude > 0.0:  # below the wavy top only (ids stay those of the box)
-                top = b.y1 + b.amplitude * np.cos(
-                    2.0 * math.pi * ((K + 0.5) * s - b.x0) / b.wavelength + b.phase)
-                below = (M + 0.5) * s < top - tol
+                below = b.inside((K + 0.5) * s, (M + 0.5) * s, s)
                 K, M = K[below], M[below]
         if kin.size and min_.size and K.size:
             cnt = K.size
@@ -198,7 +167,7 @@ def seed_blocks(grid: Grid, blocks: list[BlockSeed], spacing: float, density: fl
             floats[:, 6] = s * s
             ints = np.zeros((cnt, 2), np.int64)
             ints[:, 0] = offset + (M - m0) * nk + (K - k0)
-            ints[:, 1] = b.mat
+            ints[:, 1] = material
             parts.append(floats, ints)
         offset += nk * nm
     return parts

@@ -26,7 +26,6 @@ from gimp_par.domain.grid import Grid, ghost_width_for
 from gimp_par.domain.particles import (
     FLOAT_FIELDS,
     INT_FIELDS,
-    BlockSeed,
     Exchanger,
     Particles,
     seed_blocks,
@@ -91,11 +90,7 @@ class Simulation:
         sph_radius = case.method.sph_radius * s
         fit_radius = case.method.pressure_fit_radius * h
         self._ghost_width = ghost_width_for(h, max(sph_radius, fit_radius))
-        blocks = [
-            BlockSeed(b.x0, b.x1, b.y0, b.y1, b.u, b.v, 0, b.amplitude, b.wavelength, b.phase,
-                      b.omega, b.gradient, b.taylor_green)
-            for b in case.fluid.blocks
-        ]
+        blocks = case.fluid.blocks
         # inflow ids continue after every id the seeding reserves (wavy blocks skip some)
         self.boundary = Boundary.from_case(case, seeded_id_count(blocks, s))
         self.grid = self._make_grid(None)

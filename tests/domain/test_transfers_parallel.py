@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from gimp_par.config.case import Block
 from gimp_par.domain.boundary import boundary_arrays
 from gimp_par.domain.grid import N_P2G_FIELDS, Grid
-from gimp_par.domain.particles import FLOAT_FIELDS, BlockSeed, Exchanger, Particles, seed_blocks
+from gimp_par.domain.particles import FLOAT_FIELDS, Exchanger, Particles, seed_blocks
 from gimp_par.kernels import gimp
 
 NXC, NYC, H = 24, 16, 0.01
@@ -103,7 +104,7 @@ def test_p2g_parallel_equals_serial(comm: MPI.Comm, half_width: float) -> None:
 def test_uniform_block_interior_mass(comm: MPI.Comm) -> None:
     grid = Grid(comm, NXC, NYC, H, WALLS, 3)
     rho = 1000.0
-    parts = seed_blocks(grid, [BlockSeed(0.0, 0.16, 0.0, 0.12)], H / 2, rho)
+    parts = seed_blocks(grid, [Block(0.0, 0.16, 0.0, 0.12)], H / 2, rho)
     a = p2g_owned(grid, parts, H / 4)
     on = grid.owned_nodes
     full = rho * H * H
@@ -120,7 +121,7 @@ def test_uniform_block_interior_mass(comm: MPI.Comm) -> None:
 
 
 def test_seeding_independent_of_rank_count(comm: MPI.Comm) -> None:
-    blocks = [BlockSeed(0.0, 0.1, 0.0, 0.05), BlockSeed(0.15, 0.2, 0.02, 0.1, u=1.0)]
+    blocks = [Block(0.0, 0.1, 0.0, 0.05), Block(0.15, 0.2, 0.02, 0.1, u=1.0)]
     par = Grid(comm, NXC, NYC, H, WALLS, 3)
     ser = Grid(MPI.COMM_SELF, NXC, NYC, H, WALLS, 3)
     pp = seed_blocks(par, blocks, H, 1000.0)
