@@ -4,11 +4,11 @@ Each entry says what the rest of the code needs to know about a solver: its PETS
 default options (under the `pressure_` prefix, pushed by pressure.push_options), the
 label of the run's printout, what its preconditioner set-up is called in the benchmark's
 report, whether its block is replicated on every rank (a direct factorisation, with its
-memory check), and whether it refuses a closed tank. case.py validates against it,
-pressure.py, simulation.py, __main__.py and bench.py read from it; `"auto"` (AUTO) is
-not a solver but the run's choice of one (pressure.choose_solver).
+memory check), and whether it refuses a closed tank. schema.py and case.py validate
+against it, pressure.py, simulation.py, __main__.py and bench.py read from it; `"auto"`
+(AUTO) is not a solver but the run's choice of one (pressure.choose_solver).
 
-Pure Python, no MPI or PETSc: case.py (MPI-free) imports it.
+Pure Python, no MPI or PETSc: the config layer (MPI-free) imports it.
 """
 
 from __future__ import annotations

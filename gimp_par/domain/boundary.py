@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gimp_par.config.case import SIDES, Case, Obstacle, Port
+from gimp_par.config.model import SIDES, Case, Obstacle, Port
 from gimp_par.kernels.boundary import OPEN, PRESCRIBED, BoundaryArrays
 
 # the one encoding of the case's wall types: (kind of the side's faces, no-slip)

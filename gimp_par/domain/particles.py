@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 from mpi4py import MPI
 
-from gimp_par.config.case import Block
+from gimp_par.config.model import Block
 from gimp_par.domain.grid import Grid
 from gimp_par.kernels.motion import compact, pack_near_box, particle_owners
 

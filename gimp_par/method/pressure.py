@@ -38,7 +38,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from gimp_par.config.case import PETSC_PREFIX, Case
+from gimp_par.config.model import PETSC_PREFIX, Case
 from gimp_par.config.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import is_closed

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from gimp_par.config.case import Case, parse_case
+from gimp_par.config.case import parse_case
+from gimp_par.config.model import Case
 from gimp_par.run.output import CASE_FILE, RUN_FILE, TIMESERIES_FILE
 
 

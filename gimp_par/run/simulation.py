@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from mpi4py import MPI
 
-from gimp_par.config.case import Case
+from gimp_par.config.model import Case
 from gimp_par.config.pressure_solvers import AUTO, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import Boundary

@@ -54,7 +54,8 @@ from typing import Any
 
 import numpy as np
 
-from gimp_par.config.case import Case, CaseError
+from gimp_par.config.model import Case
+from gimp_par.errors import CaseError
 from gimp_par.run import rundir
 
 STANDING_WAVE_TOLERANCE = 0.03  # at 40 cells of depth (measured 3.1% at 20, 2.1% at 40)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from gimp_par.config.case import CaseError
+from gimp_par.errors import CaseError
 from gimp_par.tools import checks
 from gimp_par.tools.validate import load_reference
 

@@ -12,17 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from gimp_par.config.case import (
-    PRESETS,
-    Block,
-    Case,
-    apply_overrides,
-    load_case,
-    main,
-    parse_case,
-    schema_markdown,
-)
+from gimp_par.config.case import apply_overrides, load_case, main, parse_case
+from gimp_par.config.model import Block, Case
+from gimp_par.config.presets import PRESETS
 from gimp_par.config.pressure_solvers import GAMG
+from gimp_par.config.schema_doc import schema_markdown
 from gimp_par.errors import CaseError
 
 ROOT = Path(__file__).resolve().parents[2]

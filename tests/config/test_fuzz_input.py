@@ -20,7 +20,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from gimp_par.config.case import Case, apply_overrides, parse_case
+from gimp_par.config.case import apply_overrides, parse_case
+from gimp_par.config.model import Case
 from gimp_par.errors import CaseError
 
 ROOT = Path(__file__).resolve().parents[2]

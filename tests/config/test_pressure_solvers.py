@@ -18,7 +18,8 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from gimp_par.config import pressure_solvers
-from gimp_par.config.case import PETSC_PREFIX, load_case
+from gimp_par.config.case import load_case
+from gimp_par.config.model import PETSC_PREFIX
 from gimp_par.config.pressure_solvers import AUTO, CHOICES, DEFAULT, SOLVERS, solver_kind
 from gimp_par.errors import CaseError
 from gimp_par.method.pressure import pop_options, push_options, user_options

@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from gimp_par.config.case import WALL_TYPES, CaseError, parse_case
+from gimp_par.config.case import parse_case
+from gimp_par.config.model import WALL_TYPES
 from gimp_par.domain.boundary import WALL_ENCODING, Boundary, boundary_arrays
+from gimp_par.errors import CaseError
 from gimp_par.kernels.boundary import OPEN, PRESCRIBED
 
 BASE = """

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from gimp_par.config.case import Block
+from gimp_par.config.model import Block
 from gimp_par.domain.boundary import boundary_arrays
 from gimp_par.domain.grid import N_P2G_FIELDS, Grid
 from gimp_par.domain.particles import FLOAT_FIELDS, Exchanger, Particles, seed_blocks

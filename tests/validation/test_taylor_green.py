@@ -10,7 +10,8 @@ import pytest
 from helpers import ROOT, run_case
 from mpi4py import MPI
 
-from gimp_par.config.case import CaseError, load_case
+from gimp_par.config.case import load_case
+from gimp_par.errors import CaseError
 from gimp_par.tools import checks
 
 # 16 x 16 cells (a quarter of the case's resolution), the case's 0.5 s: 52 steps at the
