@@ -1,12 +1,13 @@
 """The pressure solvers `pressure.solver` may name: one registry, the one owner of their facts.
 
 Each entry says what the rest of the code needs to know about a solver: its PETSc
-default options (under the `pressure_` prefix, pushed by pressure.push_options), the
+default options (under the `pressure_` prefix; method/pressure.PressureOptions), the
 label of the run's printout, what its preconditioner set-up is called in the benchmark's
 report, whether its block is replicated on every rank (a direct factorisation, with its
-memory check), and whether it refuses a closed tank. schema.py and case.py validate
-against it, pressure.py, simulation.py, __main__.py and bench.py read from it; `"auto"`
-(AUTO) is not a solver but the run's choice of one (pressure.choose_solver).
+memory check), and whether it refuses a closed tank. config/schema.py and config/case.py
+validate against it; method/pressure.py, run/simulation.py, run/cli.py and tools/bench.py
+read from it; `"auto"` (AUTO) is not a solver but the run's choice of one
+(pressure.choose_solver).
 
 Pure Python, no MPI or PETSc: the config layer (MPI-free) imports it.
 """
@@ -80,7 +81,7 @@ SOLVERS: dict[str, SolverKind] = {k.name: k for k in (GAMG, DIRECT)}
 AUTO = "auto"
 # what `pressure.solver` may say
 CHOICES = (AUTO, *SOLVERS)
-# the solver a PressureSolver or push_options gets when none is named
+# the solver a PressureSolver or PressureOptions gets when none is named
 DEFAULT = GAMG.name
 
 

@@ -32,6 +32,8 @@ factor less), applied once by Richardson with its residual checked.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,13 +70,6 @@ class SolveStats:
     rebuilt: bool = False  # the band (and its block and preconditioner) was rebuilt
 
 
-# What push_options did, for the next push (and pop_options) to undo: the option names
-# (with the prefix) it set, and the names (without it) the case or command line set. They
-# outlive any one solver: the options stay in PETSc's process-wide database for the whole
-# run: each KSP the solver creates (at a band rebuild, the fallback) reads them then,
-# and the direct solver reads them and user_options() at each build.
-_pushed: set[str] = set()
-_user: set[str] = set()
 # The direct solve's memory on every rank (its block is replicated): 12 bytes per
 # nonzero of the Cholesky factor (value and 32-bit column index) and about 200 bytes per
 # unknown (the replicated pattern and values, the gathered right-hand sides, the
@@ -152,42 +147,48 @@ ORDERINGS = ("nd", "qmd")
 ORDERING_OPTION = "pc_factor_mat_ordering_type"
 
 
-def user_options() -> set[str]:
-    """The pressure options (names without the prefix) the case file or the command line
-    set, as of the last push_options."""
-    return set(_user)
+class PressureOptions:
+    """The PETSc options of a run's pressure solves, under the prefix `pressure_`: the
+    solver's set (pressure_solvers.SOLVERS), the case's on top, and the command line's,
+    which win.
 
-
-def push_options(case_options: tuple[tuple[str, str], ...], solver: str = DEFAULT) -> None:
-    """Put the option set of `solver` (a key of pressure_solvers.SOLVERS) and the case's options
-    under the `pressure_` prefix.
-
-    Options given on the command line win over the case file, which wins over the
-    solver's set. Options this function pushed for an earlier case are replaced.
+    They are in PETSc's database only while a KSP reads them (`with options.pushed():`
+    around its creation and each solve, where GAMG makes its levels): nothing lingers
+    between solvers or runs, so any `pressure_` option found there at a push is the
+    command line's.
     """
-    pop_options()
-    opts = PETSc.Options()
-    from_cli = {n for n in opts.getAll() if n.startswith(PREFIX)}
-    _user.clear()
-    _user.update(n[len(PREFIX):] for n in from_cli)
-    _user.update(k for k, _ in case_options)
-    merged = dict(solver_kind(solver).options)
-    merged.update(dict(case_options))
-    for key, value in merged.items():
-        name = PREFIX + key
-        if name not in from_cli:
-            opts.setValue(name, value)
-            _pushed.add(name)
 
+    def __init__(self, case_options: tuple[tuple[str, str], ...] = (),
+                 solver: str = DEFAULT) -> None:
+        self.values = {**dict(solver_kind(solver).options), **dict(case_options)}
+        self.case_names = frozenset(k for k, _ in case_options)
 
-def pop_options() -> None:
-    """Delete the options the last push_options put in PETSc's database (the solver's set
-    and the case's, never a command-line value), leaving it as a fresh process has it; a
-    later push_options then sees only the command line's. user_options() is unchanged."""
-    opts = PETSc.Options()
-    for name in _pushed:
-        opts.delValue(name)
-    _pushed.clear()
+    @staticmethod
+    def command_line() -> set[str]:
+        """The pressure options (names without the prefix) in PETSc's database outside a
+        push: the command line's."""
+        return {n[len(PREFIX):] for n in PETSc.Options().getAll() if n.startswith(PREFIX)}
+
+    def user(self) -> set[str]:
+        """The pressure options (names without the prefix) the case or the command line set."""
+        return set(self.case_names) | self.command_line()
+
+    @contextmanager
+    def pushed(self) -> Iterator[None]:
+        """The options in PETSc's database for the block's duration (none the command line
+        set is touched); removed after it, also on an exception."""
+        opts = PETSc.Options()
+        from_cli = self.command_line()
+        added = []
+        for key, value in self.values.items():
+            if key not in from_cli:
+                opts.setValue(PREFIX + key, value)
+                added.append(PREFIX + key)
+        try:
+            yield
+        finally:
+            for name in added:
+                opts.delValue(name)
 
 
 class PressureSolver:
@@ -200,9 +201,11 @@ class PressureSolver:
 
     def __init__(self, grid: Grid, rho0: float, even_split: bool = True, band: int = 0,
                  light: tuple[float, float, float, float] | None = None,
-                 solver: str = DEFAULT) -> None:
+                 solver: str = DEFAULT, options: PressureOptions | None = None) -> None:
         self.grid = grid
         self.rho0 = rho0
+        # the KSPs' options (the solver's set without case options unless given)
+        self.options = options if options is not None else PressureOptions((), solver)
         # the solve's rows: the band's block, or with the direct solver every cell as one
         # block; under the direct solver the block is replicated: every rank factors all
         # of it itself (as PCREDUNDANT would), from one all-gather of the ranks' values
@@ -306,7 +309,8 @@ class PressureSolver:
         ksp.setOptionsPrefix(PREFIX)
         ksp.setOperators(A)
         ksp.setInitialGuessNonzero(True)
-        ksp.setFromOptions()
+        with self.options.pushed():
+            ksp.setFromOptions()
         return ksp
 
     def _coo_pattern(self) -> tuple[np.ndarray, np.ndarray]:
@@ -491,7 +495,8 @@ class PressureSolver:
         self.fresh_setup_next = False
         x.copy(guess)
         self.ksp.setOperators(self.A)
-        self.ksp.solve(b, x)
+        with self.options.pushed():  # GAMG makes its levels, reading their options, here
+            self.ksp.solve(b, x)
         stats = SolveStats(self.ksp.getIterationNumber(), self.ksp.getResidualNorm(),
                            int(self.ksp.getConvergedReason()), unknowns=self.A.getSize()[0],
                            rebuilt=rebuilt)
@@ -511,7 +516,8 @@ class PressureSolver:
         fb = self._fallback()
         guess.copy(x)
         fb.setOperators(self.A)
-        fb.solve(b, x)
+        with self.options.pushed():
+            fb.solve(b, x)
         reason = int(fb.getConvergedReason())
         stats = SolveStats(
             first.iterations + fb.getIterationNumber(), fb.getResidualNorm(), reason, True,
@@ -614,13 +620,13 @@ class PressureSolver:
             ksp.getPC().setFactorOrdering("natural")
         return ksp
 
-    @staticmethod
-    def _options_name_the_factor() -> bool:
+    def _options_name_the_factor(self) -> bool:
         """Whether the options name a preconditioner other than a factorisation, or a
         factorisation's ordering: then the direct solve leaves the block in its order."""
-        pc_type = PETSc.Options().getString(PREFIX + "pc_type", PETSc.PC.Type.CHOLESKY)
+        with self.options.pushed():
+            pc_type = PETSc.Options().getString(PREFIX + "pc_type", PETSc.PC.Type.CHOLESKY)
         return (pc_type not in (PETSc.PC.Type.CHOLESKY, PETSc.PC.Type.LU)
-                or ORDERING_OPTION in user_options())
+                or ORDERING_OPTION in self.options.user())
 
     def _elimination_order(self, pattern: PETSc.Mat) -> np.ndarray:
         """The rows of the block (`pattern`: its nonzeros, on this rank) in the order a direct
@@ -704,8 +710,9 @@ class PressureSolver:
             ksp.setTolerances(rtol=rtol, atol=atol, max_it=20000)
             ksp.setInitialGuessNonzero(True)
             ksp.setOperators(self.A)
-            ksp.setFromOptions()
-            ksp.setUp()
+            with self.options.pushed():
+                ksp.setFromOptions()
+                ksp.setUp()
             for sub in ksp.getPC().getBJacobiSubKSP():
                 sub.getPC().setType(PETSc.PC.Type.ICC)
             self._fallback_ksp = ksp

@@ -35,7 +35,7 @@ from gimp_par.errors import SimulationError
 from gimp_par.kernels.gimp import sort_key
 from gimp_par.kernels.motion import fastest_speed
 from gimp_par.kernels.sph import lattice_stability
-from gimp_par.method.pressure import PressureSolver, SolveStats, choose_solver, push_options
+from gimp_par.method.pressure import PressureOptions, PressureSolver, SolveStats, choose_solver
 from gimp_par.method.step import (
     Physics,
     Stepper,
@@ -105,7 +105,6 @@ class Simulation:
                 case, pressure=dataclasses.replace(case.pressure, solver=name))
             self.case = case
             self.solver_choice = f'pressure.solver = "{AUTO}" picked "{name}": {why}'
-        push_options(case.pressure.petsc_options, case.pressure.solver)
         rho0 = case.fluid.density
         self.physics = Physics(
             rho0=rho0,
@@ -167,7 +166,9 @@ class Simulation:
         self.solver = PressureSolver(self.grid, self.case.fluid.density,
                                      even_split=self.case.parallel.load_balance == "particles",
                                      band=band, light=light,
-                                     solver=self.case.pressure.solver)
+                                     solver=self.case.pressure.solver,
+                                     options=PressureOptions(self.case.pressure.petsc_options,
+                                                             self.case.pressure.solver))
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
 
     def rebalance(self) -> bool:

@@ -283,6 +283,8 @@ def run_benchmark(
             return {"s": seconds, "ms_per_step": ms, "us_per_particle_step": us}
 
         its_arr = np.asarray(its if its else [0])
+        with sim.solver.options.pushed():  # the database as the solves read it
+            options_in_effect = {k: str(v) for k, v in sorted(PETSc.Options().getAll().items())}
         result: dict[str, Any] = {
             "case_name": case.name,
             "machine": machine,
@@ -361,7 +363,7 @@ def run_benchmark(
                 "note": "peak RSS (ru_maxrss) includes the Python/numba/PETSc baseline; "
                 "baseline = peak RSS after the imports, before the case is built",
             },
-            "petsc_options": {k: str(v) for k, v in sorted(PETSc.Options().getAll().items())},
+            "petsc_options": options_in_effect,
         }
         return result
     finally:
@@ -457,12 +459,7 @@ def _init_petsc(petsc_args: list[str]) -> set[str]:
         return set()
     from petsc4py import PETSc
 
-    from gimp_par.method import pressure
-
     opts = PETSc.Options()
-    # forget the defaults an earlier Simulation pushed, as in a fresh process: otherwise
-    # the next push_options() would delete a command-line value of the same name
-    pressure.pop_options()
     before = set(opts.getAll())
     if petsc_args:
         opts.insertString(" ".join(petsc_args))

@@ -1,5 +1,5 @@
 """The pressure-solver registry (gimp_par/config/pressure_solvers.py) is the one owner of the
-solvers' facts: case validation accepts every entry and nothing else, push_options pushes
+solvers' facts: case validation accepts every entry and nothing else, PressureOptions pushes
 its option set, and the run's printout, the benchmark's table and the solver's replicated
 block read its label, set-up name and flag from it (patched entries show through).
 
@@ -13,7 +13,7 @@ import subprocess
 import sys
 
 import pytest
-from helpers import ROOT
+from helpers import ROOT, advance
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -22,7 +22,7 @@ from gimp_par.config.case import load_case
 from gimp_par.config.model import PETSC_PREFIX
 from gimp_par.config.pressure_solvers import AUTO, CHOICES, DEFAULT, SOLVERS, solver_kind
 from gimp_par.errors import CaseError
-from gimp_par.method.pressure import pop_options, push_options, user_options
+from gimp_par.method.pressure import PressureOptions
 from gimp_par.run.simulation import Simulation
 from gimp_par.tools import bench
 
@@ -67,20 +67,42 @@ def test_unknown_solver_is_refused_in_one_line() -> None:
     assert "\n" not in str(e.value)
 
 
+def pressure_options_in_petsc() -> dict[str, str]:
+    """The `pressure_` options in PETSc's database (names without the prefix)."""
+    return {k[len(PETSC_PREFIX):]: str(v) for k, v in PETSc.Options().getAll().items()
+            if k.startswith(PETSC_PREFIX)}
+
+
 @pytest.mark.parametrize("name", list(SOLVERS))
-def test_push_options_pushes_the_registry_set(name: str) -> None:
-    """push_options puts exactly the entry's option set under the prefix, the case's
-    options on top."""
-    opts = PETSc.Options()
+def test_options_are_the_registry_set_while_pushed_and_gone_after(name: str) -> None:
+    """PressureOptions puts exactly the entry's option set under the prefix, the case's
+    options on top, only inside `pushed()`; the database is as before after it."""
+    before = pressure_options_in_petsc()
+    options = PressureOptions((("ksp_rtol", "1e-10"),), name)
+    with options.pushed():
+        pushed = pressure_options_in_petsc()
+    want = {**dict(SOLVERS[name].options), "ksp_rtol": "1e-10"}
+    assert {k: pushed[k] for k in want} == want and set(pushed) == set(want) | set(before)
+    assert options.user() == {"ksp_rtol"} | set(before)
+    assert pressure_options_in_petsc() == before
+
+
+def test_a_run_leaves_no_options_behind_and_the_next_gets_its_own(comm: MPI.Comm) -> None:
+    """A direct-solver run and then a GAMG run in one process: nothing of the first stays
+    in PETSc's database (not even without destroy), and the second's KSP is GAMG's."""
+    before = pressure_options_in_petsc()
+    first = Simulation(load_case(OPEN, [*COARSE, "pressure.solver=direct"]), comm)
+    advance(first, 2)
+    assert pressure_options_in_petsc() == before
+    second = Simulation(load_case(OPEN, [*COARSE, "pressure.solver=gamg",
+                                         "method.pressure_band=0"]), comm)
     try:
-        push_options((("ksp_rtol", "1e-10"),), name)
-        pushed = {k[len(PETSC_PREFIX):]: v for k, v in opts.getAll().items()
-                  if k.startswith(PETSC_PREFIX)}
-        want = {**dict(SOLVERS[name].options), "ksp_rtol": "1e-10"}
-        assert {k: str(pushed[k]) for k in want} == want
-        assert set(pushed) == set(want) and user_options() == {"ksp_rtol"}
+        advance(second, 2)
+        assert second.solver.ksp.getPC().getType() == "gamg"
+        assert pressure_options_in_petsc() == before
     finally:
-        pop_options()
+        first.destroy()
+        second.destroy()
 
 
 @pytest.mark.parametrize("name", list(SOLVERS))

@@ -16,7 +16,7 @@ from gimp_par.config.pressure_solvers import SOLVERS
 from gimp_par.domain.grid import N_STATE_FIELDS
 from gimp_par.errors import CaseError, SimulationError
 from gimp_par.memory import MEMORY_ENV
-from gimp_par.method.pressure import PressureSolver, direct_solve_bytes, push_options
+from gimp_par.method.pressure import PressureSolver, direct_solve_bytes
 from gimp_par.run.simulation import Simulation
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s
@@ -39,22 +39,17 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
     even = case.parallel.load_balance == "particles"
     light = (*light_phase(sim), *ph.gravity)
     pressures, stats = {}, {}
-    try:
-        for name in ("gamg", "direct"):
-            # the KSP reads the options when it is created (with a band: at its first solve)
-            push_options((), name)
-            solver = PressureSolver(g, ph.rho0, even_split=even, band=band,
-                                    light=light, solver=name)
-            solver.update_band(acc)
-            solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0)
-            solver.assemble(dt)
-            stats[name] = solver.solve()
-            c = solver.owned_cells
-            pressures[name] = gather_cells(comm, c, solver.x.getArray(readonly=True)
-                                           .reshape(c.shape), (g.nyc, g.nxc))
-            solver.destroy()
-    finally:
-        push_options(sim.case.pressure.petsc_options, sim.case.pressure.solver)
+    for name in ("gamg", "direct"):
+        solver = PressureSolver(g, ph.rho0, even_split=even, band=band,
+                                light=light, solver=name)
+        solver.update_band(acc)
+        solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0)
+        solver.assemble(dt)
+        stats[name] = solver.solve()
+        c = solver.owned_cells
+        pressures[name] = gather_cells(comm, c, solver.x.getArray(readonly=True)
+                                       .reshape(c.shape), (g.nyc, g.nxc))
+        solver.destroy()
     scale = float(np.abs(pressures["gamg"]).max())
     worst = float(np.abs(pressures["direct"] - pressures["gamg"]).max())
     print(f"band {band}: direct vs GAMG {worst / scale:.2e} of the largest pressure "
@@ -117,7 +112,6 @@ def test_direct_solver_picks_the_ordering_with_the_least_fill(comm: MPI.Comm) ->
     advance(sim, 3)
     assert set(sim.solver.orderings) == {"from the options"}
     sim.destroy()
-    push_options(case.pressure.petsc_options, case.pressure.solver)
 
 
 def test_a_direct_solve_too_big_for_the_machine_stops_at_the_build(
