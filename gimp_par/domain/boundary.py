@@ -8,8 +8,8 @@ velocity at 0. Obstacles are rectangles of solid cells whose faces are walls (fr
 The kernels see all of it as one `BoundaryArrays` (gimp_par/kernels/boundary.py: a
 named tuple numba takes as one argument, with the face kinds OPEN and PRESCRIBED).
 
-A new wall type is a row of WALL_ENCODING here, the schema's WALL_TYPES in config/case.py, and the
-kernels that act on what it prescribes.
+A new wall type is a row of WALL_ENCODING here, a name in WALL_TYPES (config/model.py),
+and the kernels that act on what it prescribes.
 
 An inflow of speed U through a segment of length L brings in, between `start` and `stop`,
 the depth `D(t) = U (clip(t, start, stop) - start)` of fluid. Its particles enter in

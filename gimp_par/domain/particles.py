@@ -123,7 +123,7 @@ def seeded_id_count(blocks: Sequence[Block], spacing: float) -> int:
 def seed_blocks(grid: Grid, blocks: Sequence[Block], spacing: float, density: float,
                 material: int = MAT_FLUID) -> Particles:
     """Particles on the lattice `((k + 1/2) s, (m + 1/2) s)` inside each block (the case's
-    blocks: their lattice range and wavy top, config/case.py), this rank's cells, with
+    blocks: their lattice range and wavy top, config/model.py), this rank's cells, with
     material id `material`.
 
     Global ids follow the block order, then rows, then columns, so they do not depend on
