@@ -81,7 +81,7 @@ SOLVERS: dict[str, SolverKind] = {k.name: k for k in (GAMG, DIRECT)}
 AUTO = "auto"
 # what `pressure.solver` may say
 CHOICES = (AUTO, *SOLVERS)
-# the solver a PressureSolver or PressureOptions gets when none is named
+# the solver make_pressure_solver or PressureOptions gets when none is named
 DEFAULT = GAMG.name
 
 

@@ -44,7 +44,7 @@ from gimp_par.config.model import PETSC_PREFIX, Case
 from gimp_par.config.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import is_closed
-from gimp_par.domain.grid import Box, Grid
+from gimp_par.domain.grid import N_STATE_FIELDS, Box, Grid
 from gimp_par.errors import SimulationError
 from gimp_par.kernels import fill as kfill
 from gimp_par.kernels import poisson
@@ -192,84 +192,46 @@ class PressureOptions:
 
 
 class PressureSolver:
-    """Assembles and solves `sum_f k_f (p_c - p_nb) = rhs` on the owned cells of `grid`.
+    """Assembles and solves `sum_f k_f (p_c - p_nb) = rhs` on the owned cells of `grid`:
+    what every solve path shares (the faces, the band, the options, the fallback KSP, the
+    projection). A path (WholeTankSolver, EvenSplitSolver, BandSolver, DirectSolver)
+    owns its operator: which cells are its rows, where they live, how it is assembled and
+    solved. `make_pressure_solver` picks the path.
 
     band: `method.pressure_band` in cells (0 = every cell is an unknown); light: the light
     phase's hydrostatic pressure `eps_rho (ref + gx x + gy y)` as (eps_rho kg/m^3, ref
-    m^2/s^2, gx, gy m/s^2), required with a band.
+    m^2/s^2, gx, gy m/s^2), required with a band; cda: the cell DMDA of the solve (default
+    the grid's).
     """
 
-    def __init__(self, grid: Grid, rho0: float, even_split: bool = True, band: int = 0,
+    # the solve's rows are a block of the cells (the band's, or every cell for the direct
+    # solver), replicated on every rank (a direct factorisation) or not
+    blocked = False
+    replicated = False
+
+    def __init__(self, grid: Grid, rho0: float, band: int = 0,
                  light: tuple[float, float, float, float] | None = None,
-                 solver: str = DEFAULT, options: PressureOptions | None = None) -> None:
+                 options: PressureOptions | None = None, cda: PETSc.DMDA | None = None,
+                 solver: str = DEFAULT) -> None:
         self.grid = grid
         self.rho0 = rho0
         # the KSPs' options (the solver's set without case options unless given)
         self.options = options if options is not None else PressureOptions((), solver)
-        # the solve's rows: the band's block, or with the direct solver every cell as one
-        # block; under the direct solver the block is replicated: every rank factors all
-        # of it itself (as PCREDUNDANT would), from one all-gather of the ranks' values
-        self.replicated = solver_kind(solver).replicated
-        # what each rank may hold, for the direct solve's check at each build (collective)
-        self._rank_bytes = rank_memory_bytes(grid.comm) if self.replicated else 0
-        self.blocked = bool(band) or self.replicated
         self.orderings: dict[str, int] = {}  # the direct solver's choices, per ordering
         self._restore_band: np.ndarray | None = None  # a checkpoint's band, for update_band
         if band and light is None:
             raise ValueError("a pressure band needs the light phase's pressure (an open tank)")
         self.band = PressureBand(grid, band) if band else None
         self.light = light if light is not None else (0.0, 0.0, 0.0, 0.0)
-        self._own_cda = None
-        # with a band the block is assembled where the grid's cells are (its rows stay on
-        # the rank that assembles them): no split of the solve's own
-        if even_split and not self.blocked and grid.comm.Get_size() > 1:
-            even = PETSc.DMDA().create(
-                dim=2, dof=1, sizes=(grid.nxc, grid.nyc), proc_sizes=grid.proc_sizes,
-                stencil_type=PETSc.DMDA.StencilType.STAR, stencil_width=1,
-                comm=grid.cda.getComm())
-            ranges = tuple([int(n) for n in r] for r in even.getOwnershipRanges())
-            if ranges != grid.ownership:
-                self._own_cda = even
-            else:
-                even.destroy()
-        cda = self._own_cda if self._own_cda is not None else grid.cda
-        self.cda = cda
-        (i0, i1), (j0, j1) = cda.getRanges()
+        self.cda = cda if cda is not None else grid.cda
+        (i0, i1), (j0, j1) = self.cda.getRanges()
         self.owned_cells = Box(i0, i1, j0, j1)
-        (i0, i1), (j0, j1) = cda.getGhostRanges()
+        (i0, i1), (j0, j1) = self.cda.getGhostRanges()
         self.cell_ghost = Box(i0, i1, j0, j1)
-        self.decoupled = self._own_cda is not None
-        if self.decoupled:
-            size = grid.comm.Get_size()
-            lx, ly = (np.concatenate([[0], np.cumsum(r)]) for r in cda.getOwnershipRanges())
-            px = len(lx) - 1
-            self.rank_cells = [Box(int(lx[r % px]), int(lx[r % px + 1]), int(ly[r // px]),
-                                   int(ly[r // px + 1])) for r in range(size)]
-            # faces of the owned cells and their east/north neighbours (nodes i1, j1), in
-            # the box of the cells and one ring around them
-            node_boxes = [grid.rank_node_box(r) for r in range(size)]
-            face_boxes = [Box(max(b.i0 - 1, 0), b.i1 + 1, max(b.j0 - 1, 0), b.j1 + 1)
-                          for b in self.rank_cells]
-            # the projection reads the pressure one cell around the grid's owned nodes
-            pres_boxes = [
-                Box(max(b.i0 - 1, 0), min(b.i1 + 1, grid.nxc), max(b.j0 - 1, 0),
-                    min(b.j1 + 1, grid.nyc))
-                for b in (grid.rank_cell_box(r) for r in range(size))
-            ]
-            if pres_boxes[grid.comm.Get_rank()] != grid.cell_ghost:
-                raise AssertionError("the grid's cell ghost box is not its cells + 1")
-            fb = face_boxes[grid.comm.Get_rank()]
-            self._face_origin = (fb.i0, fb.j0)
-            self._solve_faces = np.ones((*fb.shape, poisson.N_FACE_FIELDS))
-            self._face_move = balance.BoxMove(grid.comm, node_boxes, face_boxes,
-                                              (len(ASSEMBLY_FIELDS),))
-            self._pres_move = balance.BoxMove(grid.comm, self.rank_cells, pres_boxes)
-            self._pres = np.empty(self._pres_move.shape)
-        else:
-            self.rank_cells = [grid.rank_cell_box(r) for r in range(grid.comm.Get_size())]
-        self.b = cda.createGlobalVec()
-        self.x = cda.createGlobalVec()
-        self.x_local = cda.createLocalVec()
+        self.rank_cells = [grid.rank_cell_box(r) for r in range(grid.comm.Get_size())]
+        self.b = self.cda.createGlobalVec()
+        self.x = self.cda.createGlobalVec()
+        self.x_local = self.cda.createLocalVec()
         self.x.zeroEntries()
         self.x_guess = self.x.duplicate()
         self._fallback_ksp: PETSc.KSP | None = None
@@ -277,31 +239,12 @@ class PressureSolver:
         self.fresh_setup_next = False  # rebuild the preconditioner from scratch next solve
         self.nullspace = None
         self.faces = np.zeros((*grid.ghost_nodes.shape, poisson.N_FACE_FIELDS))
-        # the operator the KSP solves: the whole matrix, or the band's block (built at
-        # each band build by _build_block, with its vectors and rows)
+        # the operator the KSP solves (the whole matrix, or the block of a block path)
         self.A: PETSc.Mat | None = None
         self._block: dict[str, PETSc.Object] = {}
-        self._band_rows = np.zeros(0, np.int64)  # owned row-major cell index per block row
-        self._band_cells = (np.zeros(0, np.int64), np.zeros(0, np.int64))  # their (i, j)
         self._band_changed = False
-        self._rebuilt = False  # the block was built since the last solve
         self._full_pass = True  # compute_faces and project cover every face this step
         self.ksp: PETSc.KSP | None = None
-        if not self.blocked:
-            # the owned cells in row-major order (j outer): the rows
-            jj, ii = np.meshgrid(np.arange(self.owned_cells.j0, self.owned_cells.j1),
-                                 np.arange(self.owned_cells.i0, self.owned_cells.i1),
-                                 indexing="ij")
-            self._cells = (ii.ravel().astype(np.int64), jj.ravel().astype(np.int64))
-            self.A = cda.createMat()
-            rows, cols = self._coo_pattern()
-            self.A.setPreallocationCOO(rows, cols)
-            self.values = np.zeros(cols.size)
-            if is_closed(grid.boundary, grid.nxc, grid.nyc):
-                self.nullspace = PETSc.NullSpace().create(constant=True,
-                                                          comm=self.A.getComm())
-                self.A.setNullSpace(self.nullspace)
-            self.ksp = self._new_ksp(self.A)
 
     def _new_ksp(self, A: PETSc.Mat) -> PETSc.KSP:
         """The main KSP (CG + GAMG by default) under the options prefix `pressure_`."""
@@ -312,29 +255,6 @@ class PressureSolver:
         with self.options.pushed():
             ksp.setFromOptions()
         return ksp
-
-    def _coo_pattern(self) -> tuple[np.ndarray, np.ndarray]:
-        """Global row and column indices (S, W, C, E, N order) of the owned rows' entries.
-
-        Set once with MatSetPreallocationCOO; each step only the values are refreshed.
-        """
-        g = self.grid
-        c = self.owned_cells
-        gc = self.cell_ghost
-        gnx = gc.i1 - gc.i0
-        lgmap = self.cda.getLGMap()
-        jj, ii = np.meshgrid(np.arange(c.j0, c.j1), np.arange(c.i0, c.i1), indexing="ij")
-        ii, jj = ii.ravel(), jj.ravel()
-        # per owned cell (row-major), its existing neighbours in S, W, C, E, N order
-        offsets = ((0, -1), (-1, 0), (0, 0), (1, 0), (0, 1))
-        ci = np.stack([ii + di for di, _ in offsets], axis=1)
-        cj = np.stack([jj + dj for _, dj in offsets], axis=1)
-        exists = (ci >= 0) & (ci < g.nxc) & (cj >= 0) & (cj < g.nyc)
-        rows = np.broadcast_to(((jj - gc.j0) * gnx + (ii - gc.i0))[:, None], ci.shape)[exists]
-        cols = ((cj - gc.j0) * gnx + (ci - gc.i0))[exists]
-        grow = lgmap.apply(np.asarray(rows, dtype=PETSc.IntType))
-        gcol = lgmap.apply(np.asarray(cols, dtype=PETSc.IntType))
-        return np.asarray(grow, dtype=PETSc.IntType), np.asarray(gcol, dtype=PETSc.IntType)
 
     def compute_faces(
         self,
@@ -426,43 +346,8 @@ class PressureSolver:
         self._full_pass = True
 
     def assemble(self, dt: float) -> None:
-        """Refresh matrix values and right-hand side from `self.faces` (with a band: the
-        block's, rebuilt first if the band was)."""
-        g = self.grid
-        gi0, gj0 = g.origin
-        if self.blocked:
-            if self._band_changed or not self._block:
-                self._build_block()
-            blk = self._block
-            values = self.values
-            rhs = self._rhs if self.replicated else blk["b"].getArray()
-            wrong = poisson.assemble(
-                self.faces, gi0, gj0, *self._band_cells, g.nxc, g.nyc, g.h, dt, self.rho0,
-                g.boundary, True, *self.light, values, rhs)
-            if wrong:
-                raise AssertionError(f"{wrong} cells of the band's block are flagged held")
-            if self.replicated:
-                # the ranks' values in rank order are the replicated pattern's; the
-                # right-hand sides go to the rows of the elimination order
-                comm = g.comm
-                comm.Allgatherv(values, [self._all_values, self._value_counts, MPI.DOUBLE])
-                comm.Allgatherv(rhs, [self._all_rhs, self._rhs_counts, MPI.DOUBLE])
-                np.take(self._all_rhs, self._eliminated, out=blk["b"].getArray())
-                values = self._all_values
-            self.A.setValuesCOO(values, addv=PETSc.InsertMode.INSERT_VALUES)
-            return
-        faces = self.faces
-        if self.decoupled:
-            # the faces the solve's rows read, from the ranks owning them in the grid
-            faces = self._face_move.run(self.faces[g.own_slice], self._solve_faces,
-                                        ASSEMBLY_FIELDS)
-            gi0, gj0 = self._face_origin
-        poisson.assemble(faces, gi0, gj0, *self._cells, g.nxc, g.nyc, g.h, dt, self.rho0,
-                         g.boundary, False, *self.light, self.values,
-                         self.b.getArray())
-        self.A.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
-        if self.nullspace is not None:
-            self.nullspace.remove(self.b)
+        """Refresh the operator's values and right-hand side from `self.faces`."""
+        raise NotImplementedError
 
     def solve(self) -> SolveStats:
         """Solve for the cell pressures (Pa) in `self.x`; raises SimulationError on divergence.
@@ -473,26 +358,12 @@ class PressureSolver:
         always SPD: slower, but it keeps a long run alive. Only if that fails too does the
         run stop. With a band both solve the band's (symmetric) block.
         """
-        rebuilt = False
-        if self.blocked:
-            blk = self._block
-            b, x, guess = blk["b"], blk["x"], blk["guess"]
-            rebuilt, self._rebuilt = self._rebuilt, False
-            if self.A.getSize()[0] == 0:  # no mass anywhere: every cell is held
-                return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL),
-                                  rebuilt=rebuilt)
-            if rebuilt and self.replicated:
-                self.ksp = self._direct_ksp()
-        else:
-            b, x, guess = self.b, self.x, self.x_guess
-            if self.fresh_setup_next:
-                # GAMG reuses parts of its earlier set-ups (3.4x cheaper than a fresh one,
-                # and the iterations depend on that history): a periodic fresh set-up makes
-                # the run independent of where it was started, so a restart continues bit
-                # for bit (with a band, the band is rebuilt instead, with a fresh KSP)
-                self.ksp.destroy()
-                self.ksp = self._new_ksp(self.A)
-        self.fresh_setup_next = False
+        raise NotImplementedError
+
+    def _run_ksp(self, b: PETSc.Vec, x: PETSc.Vec, guess: PETSc.Vec,
+                 rebuilt: bool) -> SolveStats:
+        """Solve A x = b with the KSP from x (kept in `guess`), and with the fallback from
+        the same guess if it fails."""
         x.copy(guess)
         self.ksp.setOperators(self.A)
         with self.options.pushed():  # GAMG makes its levels, reading their options, here
@@ -502,12 +373,6 @@ class PressureSolver:
                            rebuilt=rebuilt)
         if stats.reason < 0:
             stats = self._solve_fallback(stats, b, x, guess)
-        if self.blocked:
-            mine = x.getArray(readonly=True)
-            if self.replicated:  # this rank's rows, from where the elimination order put them
-                mine = mine[self._position[self._row_start:self._row_start
-                                           + self._band_rows.size]]
-            self.x.getArray()[self._band_rows] = mine
         return stats
 
     def _solve_fallback(self, first: SolveStats, b: PETSc.Vec, x: PETSc.Vec,
@@ -532,6 +397,301 @@ class PressureSolver:
                 f"{reason}, {fb.getIterationNumber()} iterations, residual {stats.residual:.3e})",
             )
         return stats
+
+    def _fallback(self) -> PETSc.KSP:
+        """The robust fallback KSP (created on first use)."""
+        if self._fallback_ksp is None:
+            ksp = PETSc.KSP().create(comm=self.A.getComm())
+            ksp.setOptionsPrefix(PREFIX + "fallback_")
+            ksp.setType(PETSc.KSP.Type.CG)
+            ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
+            rtol, atol, _, _ = self.ksp.getTolerances()
+            ksp.setTolerances(rtol=rtol, atol=atol, max_it=20000)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setOperators(self.A)
+            with self.options.pushed():
+                ksp.setFromOptions()
+                ksp.setUp()
+            for sub in ksp.getPC().getBJacobiSubKSP():
+                sub.getPC().setType(PETSc.PC.Type.ICC)
+            self._fallback_ksp = ksp
+        return self._fallback_ksp
+
+    def cell_pressures(self) -> np.ndarray:
+        """The cell pressures (Pa) of the grid's owned cells and one cell around them
+        (grid.cell_ghost), from the solution."""
+        g = self.grid
+        g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
+        return self.x_local.getArray(readonly=True).reshape(g.cell_ghost.shape)
+
+    def project(self, acc: np.ndarray, dt: float) -> None:
+        """Projected face velocities and pressures into the owned nodes of `grid.state_local`
+        (its ghosts are filled afterwards by grid.fill_state_ghosts)."""
+        g = self.grid
+        pc = g.cell_ghost
+        pres = self.cell_pressures()
+        gi0, gj0 = g.origin
+        n = self._active_nodes(g.owned_nodes)
+        self._full_pass = False
+        state = g.local_view(g.state_local, N_STATE_FIELDS)[n.j0 - g.ghost_nodes.j0:,
+                                              n.i0 - g.ghost_nodes.i0:]
+        poisson.project(
+            self.faces,
+            acc,
+            gi0,
+            gj0,
+            pres,
+            pc.i0,
+            pc.j0,
+            n.i0,
+            n.i1,
+            n.j0,
+            n.j1,
+            g.nxc,
+            g.nyc,
+            g.h,
+            dt,
+            g.boundary,
+            self.band is not None,
+            state,
+        )
+
+    def destroy(self) -> None:
+        """Free PETSc objects (collective)."""
+        for obj in (self.ksp, self.A, self.b, self.x, self.x_local, self.x_guess,
+                    *self._block.values()):
+            if obj is not None:
+                obj.destroy()
+        if self.band is not None:
+            self.band.destroy()
+        if self._fallback_ksp is not None:
+            self._fallback_ksp.destroy()
+        if self.nullspace is not None:
+            self.nullspace.destroy()
+
+
+class WholeTankSolver(PressureSolver):
+    """Every cell is an unknown, the rows where the solve's DMDA puts them (the grid's
+    split): one matrix, pattern set once, values refreshed each step; CG + GAMG by
+    default, its preconditioner set up afresh every 50 steps (fresh_setup_next)."""
+
+    def __init__(self, grid: Grid, rho0: float, light: tuple[float, float, float, float]
+                 | None = None, options: PressureOptions | None = None,
+                 cda: PETSc.DMDA | None = None, solver: str = DEFAULT) -> None:
+        super().__init__(grid, rho0, 0, light, options, cda, solver)
+        # the owned cells in row-major order (j outer): the rows
+        jj, ii = np.meshgrid(np.arange(self.owned_cells.j0, self.owned_cells.j1),
+                             np.arange(self.owned_cells.i0, self.owned_cells.i1),
+                             indexing="ij")
+        self._cells = (ii.ravel().astype(np.int64), jj.ravel().astype(np.int64))
+        self.A = self.cda.createMat()
+        rows, cols = self._coo_pattern()
+        self.A.setPreallocationCOO(rows, cols)
+        self.values = np.zeros(cols.size)
+        if is_closed(grid.boundary, grid.nxc, grid.nyc):
+            self.nullspace = PETSc.NullSpace().create(constant=True,
+                                                      comm=self.A.getComm())
+            self.A.setNullSpace(self.nullspace)
+        self.ksp = self._new_ksp(self.A)
+
+    def _coo_pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """Global row and column indices (S, W, C, E, N order) of the owned rows' entries.
+
+        Set once with MatSetPreallocationCOO; each step only the values are refreshed.
+        """
+        g = self.grid
+        c = self.owned_cells
+        gc = self.cell_ghost
+        gnx = gc.i1 - gc.i0
+        lgmap = self.cda.getLGMap()
+        jj, ii = np.meshgrid(np.arange(c.j0, c.j1), np.arange(c.i0, c.i1), indexing="ij")
+        ii, jj = ii.ravel(), jj.ravel()
+        # per owned cell (row-major), its existing neighbours in S, W, C, E, N order
+        offsets = ((0, -1), (-1, 0), (0, 0), (1, 0), (0, 1))
+        ci = np.stack([ii + di for di, _ in offsets], axis=1)
+        cj = np.stack([jj + dj for _, dj in offsets], axis=1)
+        exists = (ci >= 0) & (ci < g.nxc) & (cj >= 0) & (cj < g.nyc)
+        rows = np.broadcast_to(((jj - gc.j0) * gnx + (ii - gc.i0))[:, None], ci.shape)[exists]
+        cols = ((cj - gc.j0) * gnx + (ci - gc.i0))[exists]
+        grow = lgmap.apply(np.asarray(rows, dtype=PETSc.IntType))
+        gcol = lgmap.apply(np.asarray(cols, dtype=PETSc.IntType))
+        return np.asarray(grow, dtype=PETSc.IntType), np.asarray(gcol, dtype=PETSc.IntType)
+
+    def assembly_faces(self) -> tuple[np.ndarray, int, int]:
+        """The face fields the rows read and the global index of their [0, 0] node."""
+        return (self.faces, *self.grid.origin)
+
+    def assemble(self, dt: float) -> None:
+        """Refresh the matrix values and right-hand side from `self.faces`."""
+        g = self.grid
+        faces, gi0, gj0 = self.assembly_faces()
+        poisson.assemble(faces, gi0, gj0, *self._cells, g.nxc, g.nyc, g.h, dt, self.rho0,
+                         g.boundary, False, *self.light, self.values,
+                         self.b.getArray())
+        self.A.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
+        if self.nullspace is not None:
+            self.nullspace.remove(self.b)
+
+    def solve(self) -> SolveStats:
+        b, x, guess = self.b, self.x, self.x_guess
+        if self.fresh_setup_next:
+            # GAMG reuses parts of its earlier set-ups (3.4x cheaper than a fresh one,
+            # and the iterations depend on that history): a periodic fresh set-up makes
+            # the run independent of where it was started, so a restart continues bit
+            # for bit (with a band, the band is rebuilt instead, with a fresh KSP)
+            self.ksp.destroy()
+            self.ksp = self._new_ksp(self.A)
+        self.fresh_setup_next = False
+        return self._run_ksp(b, x, guess, False)
+
+    solve.__doc__ = PressureSolver.solve.__doc__
+
+
+class EvenSplitSolver(WholeTankSolver):
+    """The whole tank on the solve's own even split of the cells, when the grid's split
+    is particle-weighted (parallel.load_balance = "particles") and differs from it: each
+    step the assembly's faces move from the grid's ranks to the solve's, and the
+    pressures back (balance.BoxMove)."""
+
+    def __init__(self, grid: Grid, rho0: float, cda: PETSc.DMDA,
+                 light: tuple[float, float, float, float] | None = None,
+                 options: PressureOptions | None = None, solver: str = DEFAULT) -> None:
+        super().__init__(grid, rho0, light, options, cda, solver)
+        self._own_cda = cda
+        size = grid.comm.Get_size()
+        lx, ly = (np.concatenate([[0], np.cumsum(r)]) for r in cda.getOwnershipRanges())
+        px = len(lx) - 1
+        self.rank_cells = [Box(int(lx[r % px]), int(lx[r % px + 1]), int(ly[r // px]),
+                               int(ly[r // px + 1])) for r in range(size)]
+        # faces of the owned cells and their east/north neighbours (nodes i1, j1), in
+        # the box of the cells and one ring around them
+        node_boxes = [grid.rank_node_box(r) for r in range(size)]
+        face_boxes = [Box(max(b.i0 - 1, 0), b.i1 + 1, max(b.j0 - 1, 0), b.j1 + 1)
+                      for b in self.rank_cells]
+        # the projection reads the pressure one cell around the grid's owned nodes
+        pres_boxes = [
+            Box(max(b.i0 - 1, 0), min(b.i1 + 1, grid.nxc), max(b.j0 - 1, 0),
+                min(b.j1 + 1, grid.nyc))
+            for b in (grid.rank_cell_box(r) for r in range(size))
+        ]
+        if pres_boxes[grid.comm.Get_rank()] != grid.cell_ghost:
+            raise AssertionError("the grid's cell ghost box is not its cells + 1")
+        fb = face_boxes[grid.comm.Get_rank()]
+        self._face_origin = (fb.i0, fb.j0)
+        self._solve_faces = np.ones((*fb.shape, poisson.N_FACE_FIELDS))
+        self._face_move = balance.BoxMove(grid.comm, node_boxes, face_boxes,
+                                          (len(ASSEMBLY_FIELDS),))
+        self._pres_move = balance.BoxMove(grid.comm, self.rank_cells, pres_boxes)
+        self._pres = np.empty(self._pres_move.shape)
+
+    def assembly_faces(self) -> tuple[np.ndarray, int, int]:
+        """The faces the solve's rows read, from the ranks owning them in the grid."""
+        g = self.grid
+        faces = self._face_move.run(self.faces[g.own_slice], self._solve_faces, ASSEMBLY_FIELDS)
+        return (faces, *self._face_origin)
+
+    def cell_pressures(self) -> np.ndarray:
+        own = self.x.getArray(readonly=True).reshape(self.owned_cells.shape)
+        return self._pres_move.run(own, self._pres)
+
+    def destroy(self) -> None:
+        super().destroy()
+        self._own_cda.destroy()
+
+
+def even_split_cda(grid: Grid) -> PETSc.DMDA | None:
+    """PETSc's even split of the grid's cells on the grid's process grid, if it differs
+    from the grid's split (collective), else None."""
+    even = PETSc.DMDA().create(
+        dim=2, dof=1, sizes=(grid.nxc, grid.nyc), proc_sizes=grid.proc_sizes,
+        stencil_type=PETSc.DMDA.StencilType.STAR, stencil_width=1,
+        comm=grid.cda.getComm())
+    ranges = tuple([int(n) for n in r] for r in even.getOwnershipRanges())
+    if ranges != grid.ownership:
+        return even
+    even.destroy()
+    return None
+
+
+class BandSolver(PressureSolver):
+    """The band's block (method.pressure_band): the cells near mass are the unknowns, the
+    others held at the light phase's hydrostatic pressure; the block is assembled where
+    the grid's cells are (its rows stay on the rank that assembles them) and rebuilt,
+    with a fresh KSP, when the band is."""
+
+    blocked = True
+
+    def __init__(self, grid: Grid, rho0: float, band: int,
+                 light: tuple[float, float, float, float] | None = None,
+                 options: PressureOptions | None = None, solver: str = DEFAULT) -> None:
+        super().__init__(grid, rho0, band, light, options, None, solver)
+        self._band_rows = np.zeros(0, np.int64)  # owned row-major cell index per block row
+        self._band_cells = (np.zeros(0, np.int64), np.zeros(0, np.int64))  # their (i, j)
+        self._rebuilt = False  # the block was built since the last solve
+        self._row_start = 0
+
+    def assemble(self, dt: float) -> None:
+        """Refresh the block's values and right-hand side from `self.faces`, rebuilding
+        the block first if the band was."""
+        g = self.grid
+        gi0, gj0 = g.origin
+        if self._band_changed or not self._block:
+            self._build_block()
+        values, rhs = self.values, self.block_rhs()
+        wrong = poisson.assemble(
+            self.faces, gi0, gj0, *self._band_cells, g.nxc, g.nyc, g.h, dt, self.rho0,
+            g.boundary, True, *self.light, values, rhs)
+        if wrong:
+            raise AssertionError(f"{wrong} cells of the band's block are flagged held")
+        self.A.setValuesCOO(self.block_values(values, rhs),
+                            addv=PETSc.InsertMode.INSERT_VALUES)
+
+    def block_rhs(self) -> np.ndarray:
+        """Where assemble writes this rank's rows' right-hand side."""
+        return self._block["b"].getArray()
+
+    def block_values(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """The values the block's matrix takes (this rank's own)."""
+        return values
+
+    def solve(self) -> SolveStats:
+        blk = self._block
+        b, x, guess = blk["b"], blk["x"], blk["guess"]
+        rebuilt, self._rebuilt = self._rebuilt, False
+        if self.A.getSize()[0] == 0:  # no mass anywhere: every cell is held
+            return SolveStats(0, 0.0, int(PETSc.KSP.ConvergedReason.CONVERGED_ATOL),
+                              rebuilt=rebuilt)
+        if rebuilt:
+            self.prepare_ksp()
+        self.fresh_setup_next = False
+        stats = self._run_ksp(b, x, guess, rebuilt)
+        self.x.getArray()[self._band_rows] = self.own_rows(x)
+        return stats
+
+    solve.__doc__ = PressureSolver.solve.__doc__
+
+    def prepare_ksp(self) -> None:
+        """After a build, before the first solve on the new block (the block's KSP is
+        made with it)."""
+
+    def own_rows(self, x: PETSc.Vec) -> np.ndarray:
+        """This rank's rows of the block's solution."""
+        return x.getArray(readonly=True)
+
+    def block_matrix(self, coo_rows: np.ndarray, coo_cols: np.ndarray, n: int,
+                     total: int) -> PETSc.Mat:
+        """The block's matrix with its COO pattern: this rank's n rows of `total`."""
+        A = PETSc.Mat().createAIJ(size=((n, total), (n, total)), comm=self.cda.getComm())
+        A.setPreallocationCOO(coo_rows.astype(PETSc.IntType), coo_cols.astype(PETSc.IntType))
+        return A
+
+    def set_initial_guess(self, xs: PETSc.Vec, last: np.ndarray) -> None:
+        """The iterative solve starts from the last pressure of the block's rows."""
+        xs.getArray()[:] = last
+
+    def block_ksp(self, A: PETSc.Mat) -> PETSc.KSP | None:
+        """The block's KSP, made with it."""
+        return self._new_ksp(A)
 
     def _build_block(self) -> None:
         """The band's block (collective): the solved cells of this rank (those not flagged
@@ -584,12 +744,7 @@ class PressureSolver:
         coo_cols = col[keep]
         nv = int(coo_cols.size)
         self.values = np.zeros(nv)
-        if self.replicated:
-            A = self._replicated_block(comm, coo_rows, coo_cols, n)
-        else:
-            A = PETSc.Mat().createAIJ(size=((n, total), (n, total)), comm=self.cda.getComm())
-            A.setPreallocationCOO(coo_rows.astype(PETSc.IntType),
-                                  coo_cols.astype(PETSc.IntType))
+        A = self.block_matrix(coo_rows, coo_cols, n, total)
         self._row_start = start
         xs, bs = A.createVecs()
         x_own = self.x.getArray()
@@ -598,17 +753,63 @@ class PressureSolver:
             hj, hi = np.divmod(np.flatnonzero(held), c.i1 - c.i0)
             x_own[held] = eps_rho * (ref + gx * (hi + c.i0 + 0.5) * g.h
                                      + gy * (hj + c.j0 + 0.5) * g.h)
-        # the initial guess: the last pressure (the direct solver starts from zero)
-        if not self.replicated:
-            xs.getArray()[:] = x_own[rows]
+        self.set_initial_guess(xs, x_own[rows])
         self._block = {"A": A, "x": xs, "b": bs, "guess": xs.duplicate()}
         self.A = A
         self._band_rows = rows
         self._band_cells = (np.ascontiguousarray(ii, np.int64), np.ascontiguousarray(jj, np.int64))
-        # the direct solver's KSP comes at the first solve (_direct_ksp)
-        self.ksp = None if self.replicated else self._new_ksp(A)
+        self.ksp = self.block_ksp(A)
         self._band_changed = False
         self._rebuilt = True
+
+
+class DirectSolver(BandSolver):
+    """`pressure.solver = "direct"`: the block (the band's, or with no band every cell)
+    replicated on every rank, which factors all of it itself (as PCREDUNDANT would) by
+    Cholesky, from one all-gather of the ranks' values and one of their right-hand sides
+    per step; its rows renumbered into the fill-reducing order (nd or qmd) whose factor
+    has the fewest nonzeros, counted from the pattern; refused where the factor would
+    not fit (SimulationError "direct_solve_too_big")."""
+
+    replicated = True
+
+    def __init__(self, grid: Grid, rho0: float, band: int = 0,
+                 light: tuple[float, float, float, float] | None = None,
+                 options: PressureOptions | None = None, solver: str = DEFAULT) -> None:
+        super().__init__(grid, rho0, band, light, options, solver)
+        # what each rank may hold, for the check at each build (collective)
+        self._rank_bytes = rank_memory_bytes(grid.comm)
+
+    def block_rhs(self) -> np.ndarray:
+        return self._rhs
+
+    def block_values(self, values: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """The ranks' values in rank order are the replicated pattern's; the right-hand
+        sides go to the rows of the elimination order."""
+        comm = self.grid.comm
+        comm.Allgatherv(values, [self._all_values, self._value_counts, MPI.DOUBLE])
+        comm.Allgatherv(rhs, [self._all_rhs, self._rhs_counts, MPI.DOUBLE])
+        np.take(self._all_rhs, self._eliminated, out=self._block["b"].getArray())
+        return self._all_values
+
+    def prepare_ksp(self) -> None:
+        self.ksp = self._direct_ksp()
+
+    def own_rows(self, x: PETSc.Vec) -> np.ndarray:
+        """This rank's rows, from where the elimination order put them."""
+        mine = x.getArray(readonly=True)
+        return mine[self._position[self._row_start:self._row_start + self._band_rows.size]]
+
+    def block_matrix(self, coo_rows: np.ndarray, coo_cols: np.ndarray, n: int,
+                     total: int) -> PETSc.Mat:
+        return self._replicated_block(self.grid.comm, coo_rows, coo_cols, n)
+
+    def set_initial_guess(self, xs: PETSc.Vec, last: np.ndarray) -> None:
+        """The direct solve starts from zero."""
+
+    def block_ksp(self, A: PETSc.Mat) -> PETSc.KSP | None:
+        """None: the direct KSP comes at the first solve (prepare_ksp)."""
+        return None
 
     def _direct_ksp(self) -> PETSc.KSP:
         """A fresh direct KSP for the replicated block. Its rows are already in the
@@ -699,73 +900,21 @@ class PressureSolver:
                               position[all_cols].astype(PETSc.IntType))
         return A
 
-    def _fallback(self) -> PETSc.KSP:
-        """The robust fallback KSP (created on first use)."""
-        if self._fallback_ksp is None:
-            ksp = PETSc.KSP().create(comm=self.A.getComm())
-            ksp.setOptionsPrefix(PREFIX + "fallback_")
-            ksp.setType(PETSc.KSP.Type.CG)
-            ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
-            rtol, atol, _, _ = self.ksp.getTolerances()
-            ksp.setTolerances(rtol=rtol, atol=atol, max_it=20000)
-            ksp.setInitialGuessNonzero(True)
-            ksp.setOperators(self.A)
-            with self.options.pushed():
-                ksp.setFromOptions()
-                ksp.setUp()
-            for sub in ksp.getPC().getBJacobiSubKSP():
-                sub.getPC().setType(PETSc.PC.Type.ICC)
-            self._fallback_ksp = ksp
-        return self._fallback_ksp
 
-    def project(self, acc: np.ndarray, dt: float) -> None:
-        """Projected face velocities and pressures into the owned nodes of `grid.state_local`
-        (its ghosts are filled afterwards by grid.fill_state_ghosts)."""
-        g = self.grid
-        pc = g.cell_ghost
-        if self.decoupled:
-            own = self.x.getArray(readonly=True).reshape(self.owned_cells.shape)
-            pres = self._pres_move.run(own, self._pres)
-        else:
-            g.cda.globalToLocal(self.x, self.x_local, addv=PETSc.InsertMode.INSERT_VALUES)
-            pres = self.x_local.getArray(readonly=True).reshape(pc.shape)
-        gi0, gj0 = g.origin
-        n = self._active_nodes(g.owned_nodes)
-        self._full_pass = False
-        state = g.local_view(g.state_local, 8)[n.j0 - g.ghost_nodes.j0:,
-                                              n.i0 - g.ghost_nodes.i0:]
-        poisson.project(
-            self.faces,
-            acc,
-            gi0,
-            gj0,
-            pres,
-            pc.i0,
-            pc.j0,
-            n.i0,
-            n.i1,
-            n.j0,
-            n.j1,
-            g.nxc,
-            g.nyc,
-            g.h,
-            dt,
-            g.boundary,
-            self.band is not None,
-            state,
-        )
-
-    def destroy(self) -> None:
-        """Free PETSc objects (collective)."""
-        for obj in (self.ksp, self.A, self.b, self.x, self.x_local, self.x_guess,
-                    *self._block.values()):
-            if obj is not None:
-                obj.destroy()
-        if self.band is not None:
-            self.band.destroy()
-        if self._fallback_ksp is not None:
-            self._fallback_ksp.destroy()
-        if self.nullspace is not None:
-            self.nullspace.destroy()
-        if self._own_cda is not None:
-            self._own_cda.destroy()
+def make_pressure_solver(grid: Grid, rho0: float, even_split: bool = True, band: int = 0,
+                         light: tuple[float, float, float, float] | None = None,
+                         solver: str = DEFAULT, options: PressureOptions | None = None
+                         ) -> PressureSolver:
+    """The solve path of `solver` (a key of pressure_solvers.SOLVERS) and `band`: the
+    direct solver's replicated block; else with a band the band's block; else the whole
+    tank, on the solve's own even split if `even_split` and the grid's split differs from
+    it (collective)."""
+    if solver_kind(solver).replicated:
+        return DirectSolver(grid, rho0, band, light, options, solver)
+    if band:
+        return BandSolver(grid, rho0, band, light, options, solver)
+    if even_split and grid.comm.Get_size() > 1:
+        even = even_split_cda(grid)
+        if even is not None:
+            return EvenSplitSolver(grid, rho0, even, light, options, solver)
+    return WholeTankSolver(grid, rho0, light, options, None, solver)

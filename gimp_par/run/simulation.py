@@ -35,7 +35,12 @@ from gimp_par.errors import SimulationError
 from gimp_par.kernels.gimp import sort_key
 from gimp_par.kernels.motion import fastest_speed
 from gimp_par.kernels.sph import lattice_stability
-from gimp_par.method.pressure import PressureOptions, PressureSolver, SolveStats, choose_solver
+from gimp_par.method.pressure import (
+    PressureOptions,
+    SolveStats,
+    choose_solver,
+    make_pressure_solver,
+)
 from gimp_par.method.step import (
     Physics,
     Stepper,
@@ -163,12 +168,12 @@ class Simulation:
             ref = light_phase_reference(self.grid, self.physics.gravity)
             eps_rho = self.physics.air_density_ratio * self.physics.rho0
             light = (eps_rho, ref, *self.physics.gravity)
-        self.solver = PressureSolver(self.grid, self.case.fluid.density,
-                                     even_split=self.case.parallel.load_balance == "particles",
-                                     band=band, light=light,
-                                     solver=self.case.pressure.solver,
-                                     options=PressureOptions(self.case.pressure.petsc_options,
-                                                             self.case.pressure.solver))
+        case = self.case
+        self.solver = make_pressure_solver(
+            self.grid, case.fluid.density,
+            even_split=case.parallel.load_balance == "particles", band=band, light=light,
+            solver=case.pressure.solver,
+            options=PressureOptions(case.pressure.petsc_options, case.pressure.solver))
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
 
     def rebalance(self) -> bool:

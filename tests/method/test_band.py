@@ -25,7 +25,7 @@ from gimp_par.domain.grid import N_STATE_FIELDS
 from gimp_par.errors import CaseError
 from gimp_par.kernels import band as kband
 from gimp_par.kernels.gimp import F_MC
-from gimp_par.method.pressure import PressureSolver
+from gimp_par.method.pressure import make_pressure_solver
 from gimp_par.run.simulation import Simulation
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell)
@@ -81,8 +81,8 @@ def test_band_solve_matches_the_whole_tank_in_the_water(comm: MPI.Comm) -> None:
     prev = g.local_view(g.state_local, N_STATE_FIELDS)
     even = case.parallel.load_balance == "particles"
     eps_rho, ref = light_phase(sim)
-    banded = PressureSolver(g, sim.physics.rho0, even_split=even, band=3,
-                            light=(eps_rho, ref, *sim.physics.gravity))
+    banded = make_pressure_solver(g, sim.physics.rho0, even_split=even, band=3,
+                                  light=(eps_rho, ref, *sim.physics.gravity))
     full = st.solver
     for solver in (banded, full):
         solver.update_band(acc)

@@ -13,10 +13,11 @@ from mpi4py import MPI
 
 from gimp_par.config.case import load_case
 from gimp_par.config.pressure_solvers import SOLVERS
-from gimp_par.domain.grid import N_STATE_FIELDS
+from gimp_par.domain.boundary import boundary_arrays
+from gimp_par.domain.grid import N_STATE_FIELDS, Grid
 from gimp_par.errors import CaseError, SimulationError
 from gimp_par.memory import MEMORY_ENV
-from gimp_par.method.pressure import PressureSolver, direct_solve_bytes
+from gimp_par.method.pressure import direct_solve_bytes, make_pressure_solver
 from gimp_par.run.simulation import Simulation
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s
@@ -40,8 +41,8 @@ def test_direct_solve_matches_gamg_in_one_iteration(comm: MPI.Comm, band: int) -
     light = (*light_phase(sim), *ph.gravity)
     pressures, stats = {}, {}
     for name in ("gamg", "direct"):
-        solver = PressureSolver(g, ph.rho0, even_split=even, band=band,
-                                light=light, solver=name)
+        solver = make_pressure_solver(g, ph.rho0, even_split=even, band=band,
+                                      light=light, solver=name)
         solver.update_band(acc)
         solver.compute_faces(acc, prev, dt, ph.gravity, st.air_mass, 0.0)
         solver.assemble(dt)
@@ -165,3 +166,38 @@ def test_auto_picks_the_solver_and_says_why(comm: MPI.Comm, monkeypatch: pytest.
         return
     assert solver == picked, choice
     assert choice.startswith(f'pressure.solver = "auto" picked "{picked}"') and why in choice
+
+
+@pytest.mark.parametrize(("solver", "band", "ownership", "path"), [
+    ("direct", 0, None, "DirectSolver"),
+    ("direct", 3, None, "DirectSolver"),
+    ("gamg", 3, None, "BandSolver"),
+    ("gamg", 0, None, "WholeTankSolver"),
+    ("gamg", 0, "uneven", "EvenSplitSolver"),
+])
+def test_each_solver_and_band_gets_its_solve_path(comm: MPI.Comm, solver: str, band: int,
+                                                  ownership: str | None, path: str) -> None:
+    """make_pressure_solver picks one class per solve path: the direct solver's replicated
+    block, the band's block, the whole tank, and the whole tank on its own even split
+    when the grid's split is uneven (2 ranks or more)."""
+    size = comm.Get_size()
+    if ownership and size < 2:
+        pytest.skip("an uneven split needs 2 ranks or more")
+    nx, ny = 8 * size, 8
+    split = None
+    if ownership:  # the first rank gets 4 cells more than the others
+        xs = [8 + 4 if r == 0 else 8 - 4 // (size - 1) for r in range(size)]
+        xs[-1] += nx - sum(xs)
+        split = (xs, [ny])
+    walls = boundary_arrays(nx, ny, ("free-slip", "free-slip", "free-slip", "open"))
+    g = Grid(comm, nx, ny, 0.01, walls, 3, split)
+    light = (1e-3, 0.0, 0.0, -9.81) if band else None
+    s = make_pressure_solver(g, 1000.0, even_split=True, band=band, light=light, solver=solver)
+    try:
+        assert type(s).__name__ == path
+        assert s.replicated is (solver == "direct")
+        assert s.blocked is (solver == "direct" or band > 0)
+        assert (s.cda is g.cda) is (path != "EvenSplitSolver")
+    finally:
+        s.destroy()
+        g.destroy()
