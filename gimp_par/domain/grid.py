@@ -24,9 +24,8 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from gimp_par.kernels.boundary import BoundaryArrays
+from gimp_par.kernels.gimp import N_P2G_FIELDS, N_STATE_FIELDS
 
-N_P2G_FIELDS = 5  # F_MU, F_PU, F_MV, F_PV, F_MC (design.md)
-N_STATE_FIELDS = 8  # S_UOLD .. S_MC (design.md)
 WALL_SIDES = ("left", "right", "bottom", "top")
 
 

@@ -39,7 +39,7 @@ F_PU = 1
 F_MV = 2
 F_PV = 3
 F_MC = 4
-N_ACC = 5
+N_P2G_FIELDS = 5
 
 # State fields (nda, dof 8)
 S_UOLD = 0
@@ -50,11 +50,11 @@ S_VNEW = 4
 S_VW = 5
 S_P = 6
 S_MC = 7
-N_STATE = 8
+N_STATE_FIELDS = 8
 
 __all__ = [
-    "F_MU", "F_PU", "F_MV", "F_PV", "F_MC", "N_ACC",
-    "S_UOLD", "S_UNEW", "S_UW", "S_VOLD", "S_VNEW", "S_VW", "S_P", "S_MC", "N_STATE",
+    "F_MU", "F_PU", "F_MV", "F_PV", "F_MC", "N_P2G_FIELDS",
+    "S_UOLD", "S_UNEW", "S_UW", "S_VOLD", "S_VNEW", "S_VW", "S_P", "S_MC", "N_STATE_FIELDS",
     "sstar_1d", "s_1d", "p2g", "g2p", "g2p_with_increment", "cell_index", "sort_key",
 ]
 

@@ -44,10 +44,11 @@ from gimp_par.config.model import PETSC_PREFIX, Case
 from gimp_par.config.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import is_closed
-from gimp_par.domain.grid import N_STATE_FIELDS, Box, Grid
+from gimp_par.domain.grid import Box, Grid
 from gimp_par.errors import SimulationError
 from gimp_par.kernels import fill as kfill
 from gimp_par.kernels import poisson
+from gimp_par.kernels.gimp import N_STATE_FIELDS
 from gimp_par.memory import MIB, rank_memory_bytes
 from gimp_par.method.band import PressureBand
 

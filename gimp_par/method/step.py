@@ -23,10 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from mpi4py import MPI
 
-from gimp_par.domain.grid import N_P2G_FIELDS, N_STATE_FIELDS, Grid
+from gimp_par.domain.grid import Grid
 from gimp_par.domain.particles import Exchanger, Particles
 from gimp_par.kernels import gimp, poisson, sph
 from gimp_par.kernels.boundary import OPEN
+from gimp_par.kernels.gimp import N_P2G_FIELDS, N_STATE_FIELDS
 from gimp_par.kernels.motion import advance_particles, blend_velocities, keep_out_of_obstacles
 from gimp_par.method.pressure import PressureSolver, SolveStats
 

@@ -29,9 +29,9 @@ import h5py
 import numpy as np
 
 from gimp_par.domain import balance
-from gimp_par.domain.grid import N_STATE_FIELDS
 from gimp_par.domain.particles import FLOAT_FIELDS, INT_FIELDS
 from gimp_par.errors import CaseError
+from gimp_par.kernels.gimp import N_STATE_FIELDS
 from gimp_par.method.pressure import SolveStats
 from gimp_par.run.output import on_root, open_h5_for_writing, write_slab
 

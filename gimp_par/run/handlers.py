@@ -21,9 +21,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 from mpi4py import MPI
 
-from gimp_par.domain.grid import N_STATE_FIELDS
 from gimp_par.errors import RunStopped, SimulationError
-from gimp_par.kernels.gimp import F_MC, F_MU, F_MV, S_P, S_UNEW, S_VNEW
+from gimp_par.kernels.gimp import (
+    F_MC,
+    F_MU,
+    F_MV,
+    N_P2G_FIELDS,
+    N_STATE_FIELDS,
+    S_P,
+    S_UNEW,
+    S_VNEW,
+)
 from gimp_par.kernels.poisson import max_divergence
 from gimp_par.run import diagnostics as diag
 from gimp_par.run.health import (
@@ -203,7 +211,7 @@ def snapshot_fields(sim: Simulation) -> tuple[dict[str, np.ndarray], dict[str, t
         "rank": np.full(p.n, sim.comm.Get_rank(), np.int32),
     }
     state = g.local_view(g.state_local, N_STATE_FIELDS)
-    acc = g.local_view(g.p2g_local, 5)
+    acc = g.local_view(g.p2g_local, N_P2G_FIELDS)
     oc = g.owned_cells
     gi0, gj0 = g.origin
     cs = (slice(oc.j0 - gj0, oc.j1 - gj0), slice(oc.i0 - gi0, oc.i1 - gi0))

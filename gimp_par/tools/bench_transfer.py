@@ -41,8 +41,8 @@ def build(n_particles: int, h: float = 1.0e-3, jitter: float = 0.1, seed: int = 
     mass = np.full(n, 1000.0 * h * h)
     gi0 = gj0 = -gw
     gnx, gny = nxc + 1 + 2 * gw, nyc + 1 + 2 * gw
-    acc = np.zeros((gny, gnx, gk.N_ACC))
-    state = np.zeros((gny, gnx, gk.N_STATE))
+    acc = np.zeros((gny, gnx, gk.N_P2G_FIELDS))
+    state = np.zeros((gny, gnx, gk.N_STATE_FIELDS))
     state[..., gk.S_UOLD] = rng.standard_normal((gny, gnx))
     state[..., gk.S_UNEW] = rng.standard_normal((gny, gnx))
     state[..., gk.S_VOLD] = rng.standard_normal((gny, gnx))

@@ -10,7 +10,7 @@ from mpi4py import MPI
 
 from gimp_par.config.case import load_case
 from gimp_par.domain import balance
-from gimp_par.domain.grid import N_STATE_FIELDS
+from gimp_par.kernels.gimp import N_STATE_FIELDS
 from gimp_par.run.simulation import Simulation
 
 COARSE_DAM = [

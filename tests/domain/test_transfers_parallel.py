@@ -12,9 +12,10 @@ from mpi4py import MPI
 
 from gimp_par.config.model import Block
 from gimp_par.domain.boundary import boundary_arrays
-from gimp_par.domain.grid import N_P2G_FIELDS, Grid
+from gimp_par.domain.grid import Grid
 from gimp_par.domain.particles import FLOAT_FIELDS, Exchanger, Particles, seed_blocks
 from gimp_par.kernels import gimp
+from gimp_par.kernels.gimp import N_P2G_FIELDS
 
 NXC, NYC, H = 24, 16, 0.01
 WALLS = boundary_arrays(NXC, NYC, ("free-slip", "free-slip", "free-slip", "open"))
@@ -182,7 +183,7 @@ def test_ghost_particles_cover_radius(comm: MPI.Comm) -> None:
 def test_state_ghost_fill_copies_the_owners_values(comm: MPI.Comm) -> None:
     """set_state_owned then every local node, owned or ghost, holds its owner's value
     (a function of the global node and field), and state_owned gives the owned part."""
-    from gimp_par.domain.grid import N_STATE_FIELDS
+    from gimp_par.kernels.gimp import N_STATE_FIELDS
 
     grid = Grid(comm, NXC, NYC, H, WALLS, 3)
 

@@ -12,11 +12,11 @@ GW = 2
 
 
 def _zeros_acc(gw=GW, nxc=NXC, nyc=NYC):
-    return np.zeros((nyc + 1 + 2 * gw, nxc + 1 + 2 * gw, gk.N_ACC))
+    return np.zeros((nyc + 1 + 2 * gw, nxc + 1 + 2 * gw, gk.N_P2G_FIELDS))
 
 
 def _zeros_state(gw=GW, nxc=NXC, nyc=NYC):
-    return np.zeros((nyc + 1 + 2 * gw, nxc + 1 + 2 * gw, gk.N_STATE))
+    return np.zeros((nyc + 1 + 2 * gw, nxc + 1 + 2 * gw, gk.N_STATE_FIELDS))
 
 
 def _random_particles(rng, n, l, margin=0.0):
@@ -158,7 +158,7 @@ def test_p2g_out_of_array_counted_and_not_written():
     l = H / 2
     # local array covering global nodes i in [4, 8), j in [3, 6), inside a padded slab
     gi0, gj0, gnx, gny = 4, 3, 4, 3
-    slab = np.zeros((gny + 2, gnx, gk.N_ACC))
+    slab = np.zeros((gny + 2, gnx, gk.N_P2G_FIELDS))
     acc = slab[1:-1]
     assert acc.flags.c_contiguous
     x = np.array([6.0 * H, 4.05 * H])  # inside; near the left edge (reaches i = 3)
@@ -172,7 +172,7 @@ def test_p2g_out_of_array_counted_and_not_written():
     assert bad > 0
     assert np.all(slab[0] == 0) and np.all(slab[-1] == 0)
     # what was written equals the brute-force reference restricted to the array
-    g = np.zeros((NYC + 1, NXC + 1, gk.N_ACC))
+    g = np.zeros((NYC + 1, NXC + 1, gk.N_P2G_FIELDS))
     g[..., gk.F_MU], g[..., gk.F_PU] = _ref_p2g(x, y, u, mass, l, "u")
     g[..., gk.F_MV], g[..., gk.F_PV] = _ref_p2g(x, y, v, mass, l, "v")
     g[..., gk.F_MC], _ = _ref_p2g(x, y, u, mass, l, "c")
@@ -366,7 +366,7 @@ def test_branchless_weight_equals_piecewise_form(r):
 def test_g2p_out_of_array_counted():
     l = H / 2
     gi0, gj0, gnx, gny = 4, 3, 5, 4
-    st = np.ones((gny, gnx, gk.N_STATE))
+    st = np.ones((gny, gnx, gk.N_STATE_FIELDS))
     x = np.array([6.4 * H, 4.1 * H])
     y = np.array([4.6 * H, 4.6 * H])
     u = np.zeros(2)

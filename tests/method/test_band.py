@@ -21,10 +21,9 @@ from helpers import (
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case, parse_case
-from gimp_par.domain.grid import N_STATE_FIELDS
 from gimp_par.errors import CaseError
 from gimp_par.kernels import band as kband
-from gimp_par.kernels.gimp import F_MC
+from gimp_par.kernels.gimp import F_MC, N_STATE_FIELDS
 from gimp_par.method.pressure import make_pressure_solver
 from gimp_par.run.simulation import Simulation
 

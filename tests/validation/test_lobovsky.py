@@ -19,7 +19,7 @@ from helpers import ROOT, Rows
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case
-from gimp_par.kernels.gimp import N_STATE, S_MC, S_P
+from gimp_par.kernels.gimp import N_STATE_FIELDS, S_MC, S_P
 from gimp_par.run.diagnostics import probe_pressures
 from gimp_par.run.simulation import Simulation
 from gimp_par.tools import checks
@@ -46,7 +46,7 @@ def _probe_on_split(comm: MPI.Comm, field, probes: list[tuple[str, float, float]
     size, rank = comm.Get_size(), comm.Get_rank()
     i0, i1 = rank * NX // size, (rank + 1) * NX // size
     gi0, gi1 = max(i0 - 2, 0), min(i1 + 2, NX)
-    state = np.zeros((NY, gi1 - gi0, N_STATE))
+    state = np.zeros((NY, gi1 - gi0, N_STATE_FIELDS))
     xc = (np.arange(gi0, gi1) + 0.5) * H
     yc = (np.arange(NY) + 0.5) * H
     X, Y = np.meshgrid(xc, yc)

@@ -14,7 +14,7 @@ from helpers import ROOT, Rows, run_case
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case
-from gimp_par.domain.grid import N_STATE_FIELDS
+from gimp_par.kernels.gimp import N_STATE_FIELDS
 from gimp_par.kernels.poisson import max_divergence
 from gimp_par.run import diagnostics as diag
 from gimp_par.run.diagnostics import connected_extent
