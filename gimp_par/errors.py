@@ -8,6 +8,8 @@ that escapes on one rank ends the whole job through `MPI.Abort`, so no rank hang
 from __future__ import annotations
 
 import argparse
+import sys
+from collections.abc import Callable
 
 EXIT_BAD_INPUT = 2
 EXIT_RUNTIME_FAILURE = 3
@@ -72,3 +74,30 @@ def add_override_option(parser: argparse.ArgumentParser) -> None:
         metavar="SECTION.KEY=VALUE",
         help="override a case value, e.g. --set time.end=0.5 (repeatable)",
     )
+
+
+def parse_with_petsc_options(parser: argparse.ArgumentParser, argv: list[str]
+                             ) -> tuple[argparse.Namespace | None, list[str], str | None]:
+    """The parser's arguments of `argv` (without the program name), and the rest, which
+    go to PETSc (`-pressure_ksp_monitor`, `-log_view`); an unknown `--option` is an error.
+    Returns (arguments, PETSc's arguments, None), or (None, [], the error) on every rank
+    alike, so that all of them can report it and exit 2 together."""
+    try:
+        args, petsc_args = parser.parse_known_args(argv)
+    except ArgError as e:
+        return None, [], str(e)
+    bad = [a for a in petsc_args if a.startswith("--")]
+    if bad:
+        return None, [], f"unrecognized arguments: {' '.join(bad)}"
+    return args, petsc_args, None
+
+
+def report_on_root(rank: int, program: str) -> Callable[[str, int], int]:
+    """fail(message, code): print `PROGRAM: error: MESSAGE` once (rank 0), return code."""
+
+    def fail(msg: str, code: int) -> int:
+        if rank == 0:
+            print(f"{program}: error: {msg}", file=sys.stderr, flush=True)
+        return code
+
+    return fail

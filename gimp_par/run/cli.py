@@ -26,12 +26,13 @@ from gimp_par.errors import (
     EXIT_BAD_INPUT,
     EXIT_RUNTIME_FAILURE,
     EXIT_STOPPED,
-    ArgError,
     CaseError,
     RaisingArgumentParser,
     RunStopped,
     SimulationError,
     add_override_option,
+    parse_with_petsc_options,
+    report_on_root,
 )
 
 
@@ -174,16 +175,7 @@ def _remove_if_empty(run_dir: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (collective)."""
     argv = list(sys.argv if argv is None else argv)
-    parser = build_parser()
-    try:
-        args, petsc_args = parser.parse_known_args(argv[1:])
-        bad = [a for a in petsc_args if a.startswith("--")]
-        if bad:
-            raise ArgError(f"unrecognized arguments: {' '.join(bad)}")
-        arg_error = None
-    except ArgError as e:
-        arg_error = str(e)
-        petsc_args = []
+    args, petsc_args, arg_error = parse_with_petsc_options(build_parser(), argv[1:])
 
     import petsc4py
 
@@ -193,11 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     comm = MPI.COMM_WORLD
     rank = comm.Get_rank()
     install_abort_hook()
-
-    def fail(msg: str, code: int) -> int:
-        if rank == 0:
-            print(f"gimp_par: error: {msg}", file=sys.stderr, flush=True)
-        return code
+    fail = report_on_root(rank, "gimp_par")
 
     if arg_error is not None:
         return fail(f"command line: {arg_error}", EXIT_BAD_INPUT)

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from gimp_par.config.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
-from gimp_par.errors import ArgError, RaisingArgumentParser, add_override_option
+from gimp_par.errors import RaisingArgumentParser, add_override_option
 from gimp_par.run.health import (
     ENERGY_GROWTH_LIMIT,
     energy_growth,
@@ -468,26 +468,26 @@ def _init_petsc(petsc_args: list[str]) -> set[str]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; `argv` excludes the program name. Returns the exit code (collective)."""
-    from gimp_par.errors import EXIT_BAD_INPUT, EXIT_RUNTIME_FAILURE, CaseError, SimulationError
+    from gimp_par.errors import (
+        EXIT_BAD_INPUT,
+        EXIT_RUNTIME_FAILURE,
+        CaseError,
+        SimulationError,
+        parse_with_petsc_options,
+        report_on_root,
+    )
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    arg_error = None
-    petsc_args: list[str] = []
-    try:
-        args, petsc_args = parser.parse_known_args(argv)
-        bad = [a for a in petsc_args if a.startswith("--")]
-        if bad:
-            raise ArgError(f"unrecognized arguments: {' '.join(bad)}")
+    args, petsc_args, arg_error = parse_with_petsc_options(build_parser(), argv)
+    if arg_error is None:
         if args.steps < 1:
-            raise ArgError(f"--steps {args.steps}: must be >= 1")
-        if args.warmup < 0:
-            raise ArgError(f"--warmup {args.warmup}: must be >= 0")
-        if args.per_cell is not None and not 1 <= args.per_cell <= 4:
-            raise ArgError(f"--per-cell {args.per_cell}: must be 1 to 4")
-    except ArgError as e:
-        arg_error = str(e)
-        petsc_args = []
+            arg_error = f"--steps {args.steps}: must be >= 1"
+        elif args.warmup < 0:
+            arg_error = f"--warmup {args.warmup}: must be >= 0"
+        elif args.per_cell is not None and not 1 <= args.per_cell <= 4:
+            arg_error = f"--per-cell {args.per_cell}: must be 1 to 4"
+        if arg_error is not None:
+            petsc_args = []
 
     added = _init_petsc(petsc_args)
     from mpi4py import MPI
@@ -498,10 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     rank = comm.Get_rank()
     baseline = rss_peak_mib()
 
-    def fail(msg: str, code: int) -> int:
-        if rank == 0:
-            print(f"gimp_par.bench: error: {msg}", file=sys.stderr, flush=True)
-        return code
+    fail = report_on_root(rank, "gimp_par.bench")
 
     try:
         if arg_error is not None:
