@@ -7,7 +7,9 @@ from gimp_par.config.presets import PRESETS
 from gimp_par.config.schema import REQUIRED, SCHEMA, Derived, Key, num
 
 
-def _toml_value(v: object) -> str:
+def _shown_value(v: object) -> str:
+    """A default as the schema reference shows it: TOML syntax with short floats (`num`);
+    not for writing a case back (tools/study.toml_value round-trips floats exactly)."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -15,7 +17,7 @@ def _toml_value(v: object) -> str:
     if isinstance(v, float):
         return num(v)
     if isinstance(v, tuple | list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(_shown_value(x) for x in v) + "]"
     return str(v)
 
 
@@ -26,7 +28,7 @@ def _default_text(key: Key) -> str:
         return "none"
     if isinstance(key.default, Derived):
         return key.default.text
-    return f"`{_toml_value(key.default)}`"
+    return f"`{_shown_value(key.default)}`"
 
 
 def _cell(text: str) -> str:
