@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Step benchmark (issue 4) on a workstation: the named dam breaks on 1 and 2 ranks.
+# Step benchmark on a workstation: the named dam breaks on 1 and 2 ranks.
 #
 #   bash jobs/bench_workstation.sh [OUTDIR]            # default OUTDIR = runs/bench
 #

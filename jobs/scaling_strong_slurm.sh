@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Slurm template: strong scaling, the same case on 1, 2, 4, ... ranks (issue 7).
+# Slurm template: strong scaling, the same case on 1, 2, 4, ... ranks.
 #
 #   sbatch --nodes=4 --ntasks-per-node=32 jobs/scaling_strong_slurm.sh [CASE] [OUTDIR]
 #

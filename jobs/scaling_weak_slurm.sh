@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Slurm template: weak scaling, the dam break growing with the rank count (issue 7).
+# Slurm template: weak scaling, the dam break growing with the rank count.
 #
 #   sbatch --nodes=4 --ntasks-per-node=32 jobs/scaling_weak_slurm.sh [WEAK_AH] [OUTDIR]
 #

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Strong and weak scaling on a workstation with mpiexec, then the report (issue 7).
+# Strong and weak scaling on a workstation with mpiexec, then the report.
 #
 #   bash jobs/scaling_workstation.sh [OUTDIR] [RANKS...]     # default runs/scaling, ranks 1 2
 #

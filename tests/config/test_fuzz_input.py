@@ -1,4 +1,4 @@
-"""Property-based tests (hypothesis): bad input never reaches a traceback (issue 6).
+"""Property-based tests (hypothesis): bad input never reaches a traceback.
 
 Mutated and random case files and `--set` lists either parse to a `Case` or raise the
 documented `CaseError` (one line `KEY = VALUE: what is allowed`); the command line turns

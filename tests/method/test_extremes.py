@@ -1,4 +1,4 @@
-"""Numerical stability at the extremes of the parameters (coarse and short, issue 5).
+"""Numerical stability at the extremes of the parameters (coarse and short).
 
 Each variant of the coarse dam break (a/h = 10, 0.3 s) either stays within the bounds
 asserted here or stops with its documented SimulationError. Bounds: every value finite,

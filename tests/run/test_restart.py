@@ -1,4 +1,4 @@
-"""Checkpoint, restart and failure handling, end to end under mpiexec (issue 6).
+"""Checkpoint, restart and failure handling, end to end under mpiexec.
 
 Serial-only: each test launches its own MPI jobs as subprocesses with timeouts, so a
 hang fails the test instead of the suite.

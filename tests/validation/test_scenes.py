@@ -1,4 +1,4 @@
-"""The scene library (issue 7): each case against its analytic value, on coarse copies.
+"""The scene library: each case against its analytic value, on coarse copies.
 
 cases/standing_wave.toml (period vs linear theory), cases/free_fall.toml (centre of
 mass vs free fall), the wavy-top block that the standing wave starts from.
