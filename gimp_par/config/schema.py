@@ -35,7 +35,12 @@ REQUIRED = object()
 
 
 class _BadType(Exception):
-    pass
+    """A value a converter refuses, and why (`reason`: "must be finite, got nan",
+    "got a string", "element 2 must be finite, got inf"...)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -51,42 +56,65 @@ def is_number(v: object) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+def describe(v: object) -> str:
+    """What a TOML value is, for messages: "a string", "a bool", "an array of 3"..."""
+    if isinstance(v, list):
+        return f"an array of {len(v)}"
+    return {bool: "a bool", int: "an int", float: "a float", str: "a string",
+            dict: "a table"}.get(type(v), type(v).__name__)
+
+
 def _to_float(v: object) -> float:
     if not is_number(v):
-        raise _BadType
+        raise _BadType(f"got {describe(v)}")
     f = float(v)
     if not math.isfinite(f):
-        raise _BadType
+        raise _BadType(f"must be finite, got {f}")
     return f
 
 
 def _to_int(v: object) -> int:
+    if isinstance(v, float) and math.isfinite(v):
+        raise _BadType(f"got a float ({v!r}): write a whole number without a point")
     if not isinstance(v, int) or isinstance(v, bool):
-        raise _BadType
+        raise _BadType(f"got {describe(v)}")
     return v
 
 
+def _to_floats(v: object, n: int) -> tuple[float, ...]:
+    if not isinstance(v, list):
+        raise _BadType(f"got {describe(v)}")
+    if len(v) != n:
+        raise _BadType(f"got an array of {len(v)}, not {n} numbers")
+    out = []
+    for k, x in enumerate(v):
+        try:
+            out.append(_to_float(x))
+        except _BadType as e:
+            what = f"is {e.reason[4:]}" if e.reason.startswith("got ") else e.reason
+            raise _BadType(f"element {k + 1} {what}") from None
+    return tuple(out)
+
+
 def _to_pair(v: object) -> tuple[float, float]:
-    if not isinstance(v, list) or len(v) != 2:
-        raise _BadType
-    return _to_float(v[0]), _to_float(v[1])
+    a, b = _to_floats(v, 2)
+    return a, b
 
 
 def _to_quad(v: object) -> tuple[float, float, float, float]:
-    if not isinstance(v, list) or len(v) != 4:
-        raise _BadType
-    return _to_float(v[0]), _to_float(v[1]), _to_float(v[2]), _to_float(v[3])
+    a, b, c, d = _to_floats(v, 4)
+    return a, b, c, d
 
 
 def _to_str(v: object) -> str:
     if not isinstance(v, str):
-        raise _BadType
+        raise _BadType(f"got {describe(v)}")
     return v
 
 
 def _to_bool(v: object) -> bool:
     if not isinstance(v, bool):
-        raise _BadType
+        raise _BadType(f"got {describe(v)} (write true or false)")
     return v
 
 
@@ -97,9 +125,11 @@ def _to_option(v: object) -> str:
         return v
     if isinstance(v, int):
         return str(v)
-    if isinstance(v, float) and math.isfinite(v):
-        return repr(v)
-    raise _BadType
+    if isinstance(v, float):
+        if math.isfinite(v):
+            return repr(v)
+        raise _BadType(f"must be finite, got {v}")
+    raise _BadType(f"got {describe(v)}")
 
 
 FLOAT = Kind("float", _to_float)
@@ -527,22 +557,11 @@ def _full(prefix: str, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
-def _type_name(v: object) -> str:
-    if isinstance(v, list):
-        return f"array of {len(v)}"
-    return {bool: "bool", int: "int", float: "float", str: "string",
-            dict: "table"}.get(type(v), type(v).__name__)
-
-
 def _convert(key: str, kind: Kind, value: object) -> object:
     try:
         return kind.convert(value)
-    except _BadType:
-        extra = ""
-        if isinstance(value, float) and not math.isfinite(value):
-            extra = " (finite)"
-        raise CaseError(key, value, f"expected {kind.label}{extra}, "
-                        f"got {_type_name(value)}") from None
+    except _BadType as e:
+        raise CaseError(key, value, f"expected {kind.label}: {e.reason}") from None
 
 
 def _resolve(key: Key, raw: dict, prefix: str, values: dict[str, Any],
@@ -598,7 +617,7 @@ def validate(data: dict, source: str) -> dict[str, Any]:
                                 f"at least one {table.heading} table is required")
             if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
                 raise CaseError(table.path, raw, f"expected an array of tables "
-                                f"({table.heading}), got {_type_name(raw)}")
+                                f"({table.heading}), got {describe(raw)}")
             items = []
             for i, elem in enumerate(raw):
                 prefix = f"{table.path}[{i}]"
@@ -614,7 +633,7 @@ def validate(data: dict, source: str) -> dict[str, Any]:
                 raise CaseError(table.path, MISSING, f"the table {table.heading} is required")
             raw = {}
         if not isinstance(raw, dict):
-            raise CaseError(table.path, raw, f"expected a table, got {_type_name(raw)}")
+            raise CaseError(table.path, raw, f"expected a table, got {describe(raw)}")
         if table.entry is not None:
             entries = []
             rx = re.compile(table.name_pattern)

@@ -252,7 +252,7 @@ def test_wrong_type_string_for_bool():
 def test_bool_is_not_a_number(old, new, key):
     e = error(replaced(old, new))
     assert_names(e, key, "True" if "true" in new else "False")
-    assert "got bool" in str(e) or "expected [float, float]" in str(e)
+    assert "got a bool" in str(e) or "element 1 is a bool" in str(e)
 
 
 def test_bool_petsc_value_is_fine_but_table_is_not():

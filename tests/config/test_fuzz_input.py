@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 
 from gimp_par.config.case import apply_overrides, parse_case
 from gimp_par.config.model import Case
+from gimp_par.config.schema import BOOL, FLOAT, INT, PAIR, QUAD, SCHEMA, STR, Kind
 from gimp_par.errors import CaseError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -111,6 +112,57 @@ def test_apply_overrides_rejects_malformed_keys() -> None:
     for bad in ("=1", "a..b=1", "a[x]=1", "noequals", "a.b[0=1"):
         with pytest.raises(CaseError):
             apply_overrides({}, (bad,))
+
+
+# ---------------------------------------------------------------- each message class
+def _leaf_keys() -> list[tuple[str, Kind]]:
+    """(dotted key, kind) of every plain key of the schema the base case can hold: the
+    tables and the first fluid block (not the named entries)."""
+    out = []
+    for table in SCHEMA:
+        if table.entry is not None or (table.array and table.path != "fluid.blocks"):
+            continue
+        prefix = f"{table.path}[0]" if table.array else table.path
+        out += [(f"{prefix}.{k.name}" if prefix else k.name, k.kind) for k in table.keys]
+    return out
+
+
+# per kind: (value text, the reason the message must give)
+BAD_VALUES = {
+    FLOAT: [("nan", "must be finite, got nan"), ("-inf", "must be finite, got -inf"),
+            ('"x"', "got a string"), ("true", "got a bool"), ("[1.0]", "got an array of 1")],
+    PAIR: [("[0.0, nan]", "element 2 must be finite, got nan"),
+           ("[inf, 0.0]", "element 1 must be finite, got inf"),
+           ("[1.0, 2.0, 3.0]", "got an array of 3, not 2 numbers"),
+           ('[1.0, "a"]', "element 2 is a string"), ("0.5", "got a float")],
+    QUAD: [("[0.0, 0.0, 0.0, nan]", "element 4 must be finite, got nan"),
+           ("[0.0, 0.0]", "got an array of 2, not 4 numbers")],
+    INT: [("1.5", "got a float (1.5)"), ('"3"', "got a string"), ("nan", "got a float")],
+    BOOL: [("1", "got an int"), ('"yes"', "got a string")],
+    STR: [("1", "got an int"), ("[1]", "got an array of 1")],
+}
+MESSAGE_CASES = [(key, kind.label, text, reason) for key, kind in _leaf_keys()
+                 for text, reason in BAD_VALUES.get(kind, [])]
+
+
+def test_every_kind_of_the_schema_has_its_bad_values() -> None:
+    """The message classes below cover every kind a plain key of the schema has."""
+    kinds = {kind for _, kind in _leaf_keys()}
+    assert kinds <= set(BAD_VALUES), kinds - set(BAD_VALUES)
+    assert len(MESSAGE_CASES) > 100
+
+
+@pytest.mark.parametrize(("key", "label", "text", "reason"), MESSAGE_CASES,
+                         ids=[f"{k}={t}" for k, _, t, _ in MESSAGE_CASES])
+def test_a_bad_value_names_the_key_the_value_and_what_is_wrong(key, label, text, reason):
+    """Each key, given a value of each wrong class (not finite, a string, a bool, an
+    array of the wrong length, a float for an int...), is refused in one line that names
+    the key, the value, the type it expects and the reason."""
+    e = _outcome(BASE_TEXT, [f"{key}={text}"])
+    assert isinstance(e, CaseError), f"{key}={text} was accepted"
+    _check_error(e)
+    assert str(e).startswith(f"{key} = "), str(e)
+    assert f"expected {label}: {reason}" in str(e), str(e)
 
 
 # ---------------------------------------------------------------- command line, 1 and 2 ranks
