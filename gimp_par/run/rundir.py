@@ -1,6 +1,7 @@
 """Reading a finished run directory: the one place that knows how the tools find a run's
 case, provenance and time series (the names are output.py's, which writes them).
 
+    require_finished(run_dir)          # a run that reached its end, else one line why not
     case = read_case(run_dir)          # case.toml with the run's --set overrides
     ts = read_timeseries(run_dir)      # timeseries.csv, one float array per column
 
@@ -24,7 +25,12 @@ from gimp_par.run.output import CASE_FILE, RUN_FILE, TIMESERIES_FILE
 
 
 class RunDirError(ValueError):
-    """A directory that is not a readable gimp_par run (the message names the path)."""
+    """A directory that is not a readable gimp_par run, or a run that did not reach its
+    end: the message names the path, then why (`why`)."""
+
+    def __init__(self, message: str, why: str = "") -> None:
+        super().__init__(message)
+        self.why = why or message
 
 
 def case_path(run_dir: Path) -> Path:
@@ -91,3 +97,38 @@ def _number_or_nan(text: str | None) -> float:
         return float(text) if text not in (None, "") else math.nan
     except ValueError:
         return math.nan
+
+
+def require_finished(run_dir: Path) -> dict[str, Any]:
+    """run.json of a run that ran to its end. Otherwise RunDirError, in one line: the
+    directory holds no run, the run failed (with its reason), was stopped by a signal,
+    never finished (still running, or killed), or ended before its time.end
+    (`--max-steps`), so the tools say so instead of analysing a partial series."""
+    run_dir = Path(run_dir)
+
+    def refuse(why: str) -> RunDirError:
+        return RunDirError(f"{run_dir}: {why}", why)
+
+    if not case_path(run_dir).is_file():
+        raise refuse(f"not a gimp_par run directory (no {CASE_FILE})")
+    if not (run_dir / RUN_FILE).is_file():
+        raise refuse(f"the run never started writing (no {RUN_FILE})")
+    info = read_run_json(run_dir)
+    status, message = info.get("status"), info.get("message", "")
+    if status == "failed":
+        raise refuse(f"the run failed ({message}): there is nothing to check")
+    if status == "stopped":
+        raise refuse(f"the run was stopped before its end ({message}); continue it with "
+                     "--restart latest")
+    if status == "running":
+        raise refuse(f"the run did not finish ({RUN_FILE} says running: it is still running "
+                     "or was killed); continue it with --restart latest")
+    if status != "completed":
+        raise refuse(f"{RUN_FILE} has no end status")
+    ts = read_timeseries(run_dir, allow_empty=True)
+    end = read_case(run_dir).time.end
+    t_last = float(ts["time"][-1]) if ts else 0.0
+    if t_last < end * (1 - 1e-9):
+        raise refuse(f"the run stopped early: its last time-series row is at t = "
+                     f"{t_last:.6g} s, before its time.end = {end:.6g} s (--max-steps?)")
+    return info

@@ -71,12 +71,11 @@ def load_run(run_dir: Path) -> tuple[Case, dict[str, np.ndarray]]:
     """The case of a finished run (with its overrides) and its time series by column."""
     run_dir = Path(run_dir)
     try:
+        rundir.require_finished(run_dir)
         case = rundir.read_case(run_dir)
-        cols = rundir.read_timeseries(run_dir, allow_empty=True)
+        cols = rundir.read_timeseries(run_dir)
     except rundir.RunDirError as e:
-        raise CaseError("RUN_DIR", str(run_dir), f"is not a finished gimp_par run ({e})") from None
-    if not cols:
-        raise CaseError("RUN_DIR", str(run_dir), "has an empty time series")
+        raise CaseError("RUN_DIR", str(run_dir), e.why) from None
     return case, cols
 
 

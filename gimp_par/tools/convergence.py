@@ -63,6 +63,7 @@ def compared_times(a: float, n2: float, g: float) -> tuple[np.ndarray, np.ndarra
 def load_run(run_dir: Path) -> tuple[RunCurves, tuple[np.ndarray, np.ndarray]]:
     """The run's curves at its own compared points, and those times (s)."""
     run_dir = Path(run_dir)
+    rundir.require_finished(run_dir)
     overrides = rundir.run_overrides(run_dir)
     text = rundir.read_case_text(run_dir)
     geo = geometry_from_case(text, overrides)

@@ -116,7 +116,8 @@ def run_geometry(run_dir: Path) -> Geometry:
 
 
 def evaluate(run_dir: Path) -> dict[str, float]:
-    """All error figures of a run (fractions, not percent)."""
+    """All error figures of a run (fractions, not percent), up to where its series ends
+    (the study also reads runs that failed; the command refuses them first)."""
     ts = rundir.read_timeseries(run_dir)
     geo = run_geometry(run_dir)
     t, front, height = ts["time"], ts["front"], ts["height"]
@@ -236,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     run_dir = args.run_dir
     try:
+        rundir.require_finished(run_dir)
         errs = evaluate(run_dir)
     except rundir.RunDirError as e:
         print(f"gimp_par.validate: error: {e}", file=sys.stderr)

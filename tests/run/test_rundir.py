@@ -56,3 +56,42 @@ def test_partial_reads_a_crashed_runs_series(tmp_path: Path) -> None:
     assert rundir.read_timeseries(run, partial=True) == {}
     with pytest.raises(rundir.RunDirError):
         rundir.read_timeseries(run)
+
+
+@pytest.mark.parametrize(("status", "rows", "why"), [
+    ("failed", "time,front\n0,0.1\n", "the run failed (energy_growth: rose)"),
+    ("stopped", "time,front\n0,0.1\n", "was stopped before its end"),
+    ("running", "time,front\n0,0.1\n", "did not finish (run.json says running"),
+    ("completed", "time,front\n0,0.1\n0.2,0.1\n", "stopped early: its last time-series row is "
+     "at t = 0.2 s, before its time.end = 0.5 s"),
+    ("completed", "time,front\n", "stopped early: its last time-series row is at t = 0 s"),
+])
+def test_tools_refuse_a_run_that_did_not_reach_its_end_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture, status: str, rows: str, why: str) -> None:
+    """A failed, stopped, unfinished or cut-short run: require_finished says why, and the
+    checks, the validation and the convergence comparison exit 2 with that one line (the
+    checks on a cut-short run died with a numpy traceback)."""
+    from gimp_par.tools import checks, convergence, validate
+
+    run = _fake_run(tmp_path / "run", rows=rows)
+    info = json.loads((run / "run.json").read_text())
+    info.update(status=status, message="energy_growth: rose")
+    (run / "run.json").write_text(json.dumps(info))
+    with pytest.raises(rundir.RunDirError, match=why.replace("(", r"\(").replace(")", r"\)")):
+        rundir.require_finished(run)
+    for tool, argv in ((checks, ["hydrostatic", str(run)]), (validate, [str(run)]),
+                       (convergence, [str(run)])):
+        assert tool.main(argv) == 2, tool.__name__
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and why in err, (tool.__name__, err)
+
+
+def test_a_directory_without_a_run_is_named_so(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(rundir.RunDirError, match="not a gimp_par run directory"):
+        rundir.require_finished(tmp_path / "empty")
+    run = _fake_run(tmp_path / "run")
+    (run / "run.json").unlink()
+    with pytest.raises(rundir.RunDirError, match="never started writing"):
+        rundir.require_finished(run)
+    assert rundir.require_finished(_fake_run(tmp_path / "done"))["status"] == "completed"

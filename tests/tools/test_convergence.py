@@ -20,8 +20,9 @@ def fake_run(where: Path, name: str, h: float, error: float) -> Path:
     d = where / name
     d.mkdir()
     (d / "case.toml").write_text((ROOT / "cases/dam_break_cfl.toml").read_text())
-    over = [f"grid.cell_size={h!r}", f"particles.spacing={h!r}"]
-    (d / "run.json").write_text(json.dumps({"provenance": {"overrides": json.dumps(over)}}))
+    over = [f"grid.cell_size={h!r}", f"particles.spacing={h!r}", "time.end=0.4"]
+    (d / "run.json").write_text(json.dumps({"status": "completed",
+                                            "provenance": {"overrides": json.dumps(over)}}))
     t = np.linspace(0.0, 0.4, 161)
     front = (0.146 + 2.0 * t ** 2) * (1 + error)
     height = (0.292 - 0.5 * t) * (1 + error)

@@ -182,7 +182,8 @@ def _write_run(run: Path, tstar: np.ndarray, p_star: dict[str, np.ndarray]) -> N
     """A fake finished run of cases/lobovsky_2014.toml with the given probe series."""
     run.mkdir()
     (run / "case.toml").write_text((ROOT / "cases/lobovsky_2014.toml").read_text())
-    (run / "run.json").write_text(json.dumps({"provenance": {"overrides": "[]"}}))
+    (run / "run.json").write_text(json.dumps({"status": "completed",
+                                              "provenance": {"overrides": "[]"}}))
     case = load_case(ROOT / "cases/lobovsky_2014.toml")
     air = {n: EPS * RHO * G * (case.tank.height - z) for n, z, _ in checks.LOBOVSKY_SENSORS}
     t = tstar / math.sqrt(G / 0.3)
