@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from gimp_par.config.footprint import footprint
 from gimp_par.config.model import (
     PETSC_PREFIX,
     SIDES,
@@ -465,7 +466,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--doc", action="store_true", help="print docs/case_schema.md")
     p.add_argument("case", nargs="?", help="case file to validate")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--ranks", type=int, default=1,
+                   help="ranks for the memory estimate (default 1)")
     args = p.parse_args(argv)
+    if args.ranks < 1:
+        p.error(f"--ranks {args.ranks}: must be >= 1")
     if args.doc:
         sys.stdout.write(schema_markdown())
         return 0
@@ -477,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     print(f"{case.name}: ok, {case.nx_cells} x {case.ny_cells} cells, "
-          f"{case.n_particles} particles")
+          f"{case.n_particles} particles; memory {footprint(case, args.ranks).summary()}")
     return 0
 
 

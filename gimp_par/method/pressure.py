@@ -31,7 +31,6 @@ factor less), applied once by Richardson with its residual checked.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from gimp_par.config.footprint import DIRECT_MEMORY_SHARE, direct_solve_bytes
 from gimp_par.config.model import PETSC_PREFIX, Case
 from gimp_par.config.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 from gimp_par.domain import balance
@@ -69,27 +69,6 @@ class SolveStats:
     fallback: bool = False
     unknowns: int = 0  # rows the KSP solved (all cells, or the band's)
     rebuilt: bool = False  # the band (and its block and preconditioner) was rebuilt
-
-
-# The direct solve's memory on every rank (its block is replicated): 12 bytes per
-# nonzero of the Cholesky factor (value and 32-bit column index) and about 200 bytes per
-# unknown (the replicated pattern and values, the gathered right-hand sides, the
-# orderings). Before the first build the factor is estimated as DIRECT_FILL_PER_NLOGN
-# n log2 n nonzeros (nested dissection of a 5-point grid: 1.38, 1.48, 1.55, 1.61 and 1.66
-# at 2,500, 1e4, 4e4, 1.6e5 and 6.4e5 unknowns, kernels/fill.py), at a build it is counted.
-# The solve may take DIRECT_MEMORY_SHARE of what the machine gives a rank.
-DIRECT_BYTES_PER_NONZERO = 12
-DIRECT_BYTES_PER_UNKNOWN = 200
-DIRECT_FILL_PER_NLOGN = 2.0
-DIRECT_MEMORY_SHARE = 0.5
-
-
-def direct_solve_bytes(unknowns: int, factor_nonzeros: int | None = None) -> int:
-    """Bytes the direct solve holds on every rank for a block of `unknowns` rows (the
-    factor's nonzeros estimated if not given)."""
-    if factor_nonzeros is None:
-        factor_nonzeros = int(DIRECT_FILL_PER_NLOGN * unknowns * math.log2(max(unknowns, 2)))
-    return DIRECT_BYTES_PER_NONZERO * factor_nonzeros + DIRECT_BYTES_PER_UNKNOWN * unknowns
 
 
 def direct_solve_too_big(unknowns: int, rank_bytes: int, factor_nonzeros: int | None = None,

@@ -225,25 +225,31 @@ def main(argv: list[str] | None = None) -> int:
     except CaseError as e:
         return fail(str(e), EXIT_BAD_INPUT)
 
+    from gimp_par.config.footprint import footprint, too_big
     from gimp_par.config.pressure_solvers import AUTO, GAMG, solver_kind
+    from gimp_par.memory import rank_memory_bytes
+    from gimp_par.method.pressure import direct_solve_too_big
     from gimp_par.run.handlers import log
     from gimp_par.run.output import TIMING_FILE, RunOutput, prepare_run_dir
     from gimp_par.run.simulation import Simulation, run_dir_default
 
-    if (case.pressure.solver != AUTO and solver_kind(case.pressure.solver).replicated
-            and case.method.pressure_band == 0):
-        # the whole tank in one replicated block: refused before anything is allocated
-        from gimp_par.memory import rank_memory_bytes
-        from gimp_par.method.pressure import direct_solve_too_big
-
-        try:
-            why = direct_solve_too_big(case.nx_cells * case.ny_cells,
-                                       rank_memory_bytes(comm),
+    # what the run needs, refused before anything is allocated: the whole tank in one
+    # replicated direct block, then the whole run's estimate (config/footprint.py)
+    try:
+        rank_bytes = rank_memory_bytes(comm)
+        if (case.pressure.solver != AUTO and solver_kind(case.pressure.solver).replicated
+                and case.method.pressure_band == 0):
+            why = direct_solve_too_big(case.nx_cells * case.ny_cells, rank_bytes,
                                        advice=f'use "{GAMG.name}", or a pressure band')
             if why is not None:
                 raise CaseError("pressure.solver", case.pressure.solver, why)
-        except CaseError as e:
-            return fail(str(e), EXIT_BAD_INPUT)
+        why = too_big(footprint(case, comm.Get_size()), rank_bytes)
+        if why is not None:
+            raise CaseError("grid.cell_size", case.grid.cell_size,
+                            f"{case.nx_cells} x {case.ny_cells} cells and "
+                            f"{case.n_particles} particles {why}")
+    except CaseError as e:
+        return fail(str(e), EXIT_BAD_INPUT)
     if restart_meta is None:
         out_dir = args.out if args.out is not None else run_dir_default(case)
         try:

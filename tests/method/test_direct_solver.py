@@ -12,13 +12,14 @@ from helpers import ROOT, advance, factor_nonzeros, gather_cells, light_phase
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case
+from gimp_par.config.footprint import direct_solve_bytes
 from gimp_par.config.pressure_solvers import SOLVERS
 from gimp_par.domain.boundary import boundary_arrays
 from gimp_par.domain.grid import Grid
 from gimp_par.errors import CaseError, SimulationError
 from gimp_par.kernels.gimp import N_STATE_FIELDS
 from gimp_par.memory import MEMORY_ENV
-from gimp_par.method.pressure import direct_solve_bytes, make_pressure_solver
+from gimp_par.method.pressure import make_pressure_solver
 from gimp_par.run.simulation import Simulation
 
 # the coarse dam break (a/h = 10: 40 x 40 cells, one particle per cell), to t = 0.1 s

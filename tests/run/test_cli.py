@@ -88,6 +88,33 @@ def test_a_whole_tank_direct_solve_too_big_is_refused_before_anything_is_written
     assert run(args).returncode == 0
 
 
+def test_a_case_too_big_for_the_machine_is_refused_before_anything_is_allocated(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """20000 x 20000 cells (50 million particles) on 2 ranks: refused in one line with the
+    estimate per rank and what the machine gives, exit 2, no run directory, well within
+    the time and memory that allocating it would take (the schema allows the case)."""
+    out = tmp_path / "run"
+    args = ["cases/dam_break.toml", "--out", str(out), "--set", "grid.cell_size=0.0000292",
+            "--set", "particles.spacing=0.0000292"]
+    res = run(args, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stderr
+    assert "grid.cell_size = 2.92e-05: 20000 x 20000 cells" in lines[0]
+    assert "MiB per rank on 2 rank(s)" in lines[0] and "this machine gives each rank" in lines[0]
+    assert not out.exists()
+    # a case that fits by default, on a machine that gives each rank 20 MiB
+    small = ["cases/dam_break_cfl.toml", "--out", str(out), "--set", "time.end=0.002",
+             "--set", "grid.cell_size=0.00365", "--set", "particles.spacing=0.00365"]
+    monkeypatch.setenv("GIMP_PAR_RANK_MEMORY_MIB", "20")
+    res = run(small)
+    assert res.returncode == 2 and "more than the 20 MiB" in res.stderr, res.stderr
+    assert not out.exists()
+    monkeypatch.delenv("GIMP_PAR_RANK_MEMORY_MIB")
+    assert run([*small, "--quiet"]).returncode == 0
+
+
 def test_a_default_band_too_wide_for_the_ranks_is_refused(tmp_path: Path) -> None:
     """The default pressure band (4 cells) needs 5 cells per rank in each direction: a tank
     4 cells wide is refused with one line naming the key, exit 2, and no run directory."""
