@@ -104,12 +104,12 @@ def test_a_case_too_big_for_the_machine_is_refused_before_anything_is_allocated(
     assert "grid.cell_size = 2.92e-05: 20000 x 20000 cells" in lines[0]
     assert "MiB per rank on 2 rank(s)" in lines[0] and "this machine gives each rank" in lines[0]
     assert not out.exists()
-    # a case that fits by default, on a machine that gives each rank 20 MiB
+    # a case that fits by default (about 13 MiB per rank), on a machine that gives 8
     small = ["cases/dam_break_cfl.toml", "--out", str(out), "--set", "time.end=0.002",
              "--set", "grid.cell_size=0.00365", "--set", "particles.spacing=0.00365"]
-    monkeypatch.setenv("GIMP_PAR_RANK_MEMORY_MIB", "20")
+    monkeypatch.setenv("GIMP_PAR_RANK_MEMORY_MIB", "8")
     res = run(small)
-    assert res.returncode == 2 and "more than the 20 MiB" in res.stderr, res.stderr
+    assert res.returncode == 2 and "more than the 8 MiB" in res.stderr, res.stderr
     assert not out.exists()
     monkeypatch.delenv("GIMP_PAR_RANK_MEMORY_MIB")
     assert run([*small, "--quiet"]).returncode == 0

@@ -60,9 +60,19 @@ def test_compared_points_end_where_the_front_meets_the_wall() -> None:
 
 
 def test_a_run_that_ends_early_is_refused(tmp_path: Path) -> None:
+    """A run cut short (its series stops before its time.end) and a finished run whose
+    time.end comes before the last compared point are both refused, each saying why."""
     d = fake_run(tmp_path, "short", 0.0073, 0.0)
     text = (d / "timeseries.csv").read_text().splitlines()
     (d / "timeseries.csv").write_text("\n".join(text[:40]) + "\n")
+    with pytest.raises(ValueError, match="the run stopped early"):
+        convergence.load_run(d)
+    assert convergence.main([str(d)]) == 2
+    info = json.loads((d / "run.json").read_text())
+    end = float(text[39].split(",")[0])
+    info["provenance"]["overrides"] = json.dumps([*json.loads(
+        info["provenance"]["overrides"]), f"time.end={end!r}"])
+    (d / "run.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match="before the last compared point"):
         convergence.load_run(d)
     assert convergence.main([str(d)]) == 2
