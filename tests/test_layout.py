@@ -23,7 +23,7 @@ ALLOWED = {
     "tools": {"tools", "run", "method", "domain", "config", "kernels", "errors", "memory"},
 }
 COMMANDS = {"__main__", "case", "bench", "bench_transfer", "study", "validate", "checks",
-            "convergence", "scaling", "plot_lobovsky"}
+            "convergence", "scaling", "plot_lobovsky", "plot"}
 
 
 def layer_of(path: Path) -> str:

@@ -706,11 +706,12 @@ def _attr_str(v: object) -> str:
     return v.decode("utf-8") if isinstance(v, bytes) else str(v)
 
 
-def read_snapshot(path: Path | str) -> dict[str, Any]:
+def read_snapshot(path: Path | str, grid: bool = True) -> dict[str, Any]:
     """Read one snapshot file serially (tests, post-processing, the validation report).
 
     Returns {'time', 'step', 'index', 'particles': {name: array}, 'grid': {name: array},
     'provenance': dict, 'case_text': str}; particle arrays are in global (rank) order.
+    grid=False leaves the grid fields out ('grid' is {}): the plots read only particles.
     """
     with h5py.File(path, "r") as f:
         return {
@@ -718,7 +719,13 @@ def read_snapshot(path: Path | str) -> dict[str, Any]:
             "step": int(f.attrs["step"]),
             "index": int(f.attrs["index"]),
             "particles": {k: d[()] for k, d in f["particles"].items()},
-            "grid": {k: d[()] for k, d in f["grid"].items()},
+            "grid": {k: d[()] for k, d in f["grid"].items()} if grid else {},
             "provenance": json.loads(_attr_str(f.attrs["provenance"])),
             "case_text": _attr_str(f.attrs["case_toml"]),
         }
+
+
+def read_snapshot_time(path: Path | str) -> float:
+    """The simulated time (s) of one snapshot, without reading its arrays."""
+    with h5py.File(path, "r") as f:
+        return float(f.attrs["time"])

@@ -1,12 +1,13 @@
 """Reading a finished run directory: the one place that knows how the tools find a run's
-case, provenance and time series (the names are output.py's, which writes them).
+case, provenance, time series and snapshots (the names are output.py's, which writes them).
 
     require_finished(run_dir)          # a run that reached its end, else one line why not
     case = read_case(run_dir)          # case.toml with the run's --set overrides
     ts = read_timeseries(run_dir)      # timeseries.csv, one float array per column
+    snaps = snapshot_paths(run_dir)    # snapshots/snap_NNNNNN.h5, in index order
 
-Used by the checks, the dam-break validation, the convergence comparison and the
-Lobovsky plot. No MPI: these run after the job, on one process.
+Used by the checks, the dam-break validation, the convergence comparison, the
+Lobovsky plot and the pictures. No MPI: these run after the job, on one process.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from gimp_par.config.case import parse_case
 from gimp_par.config.model import Case
-from gimp_par.run.output import CASE_FILE, RUN_FILE, TIMESERIES_FILE
+from gimp_par.run.output import CASE_FILE, RUN_FILE, SNAPSHOT_DIR, TIMESERIES_FILE
 
 
 class RunDirError(ValueError):
@@ -89,6 +90,12 @@ def read_timeseries(run_dir: Path, allow_empty: bool = False,
         raise RunDirError(f"{path} has no rows")
     number = _number_or_nan if partial else float
     return {k: np.array([number(r.get(k)) for r in rows]) for k in rows[0]}
+
+
+def snapshot_paths(run_dir: Path) -> list[Path]:
+    """The run's complete snapshot files, in index order (a `*.h5.tmp` still being
+    written is not one); [] if there are none."""
+    return sorted((Path(run_dir) / SNAPSHOT_DIR).glob("snap_*.h5"))
 
 
 def _number_or_nan(text: str | None) -> float:

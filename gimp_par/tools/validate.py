@@ -146,14 +146,35 @@ def evaluate(run_dir: Path) -> dict[str, float]:
     return out
 
 
-def _plots(run_dir: Path, report: Path, geo: Geometry) -> list[str]:
-    """Front, height, clustering and pressure-field PNGs; returns the file names."""
+def dam_break_geometry(run_dir: Path) -> Geometry | None:
+    """The geometry of a run that is a Martin & Moyce dam break, the flow the reference
+    data describe: one fluid block at rest standing on the bottom against the left wall,
+    n^2 = 2, gravity straight down, no inflow, outflow or obstacle. None for any other run
+    (run_geometry would read the first block of any case)."""
+    case = rundir.read_case(run_dir)
+    if len(case.fluid.blocks) != 1 or case.ports or case.obstacles:
+        return None
+    b = case.fluid.blocks[0]
+    at_rest = (b.u, b.v, b.omega, b.amplitude, b.taylor_green, *b.gradient) == (0.0,) * 9
+    gx, gy = case.physics.gravity
+    if not (at_rest and b.x0 == 0.0 and b.y0 == 0.0 and gx == 0.0 and gy < 0.0):
+        return None
+    geo = run_geometry(run_dir)
+    return geo if abs(geo.n2 - 2.0) <= 1e-6 else None
+
+
+def plots(run_dir: Path, report: Path, geo: Geometry, partial: bool = False,
+          fields: bool = True) -> list[str]:
+    """Front, height, clustering and (`fields`) pressure-field PNGs into `report`; returns
+    the file names. partial: the series of a run that may have stopped or failed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ts = rundir.read_timeseries(run_dir)
+    ts = rundir.read_timeseries(run_dir, partial=partial)
+    if not ts:
+        return []
     t = ts["time"]
     T = t * math.sqrt(geo.n2 * geo.g / geo.a)
     tau = t * math.sqrt(geo.g / geo.a)
@@ -190,17 +211,15 @@ def _plots(run_dir: Path, report: Path, geo: Geometry) -> list[str]:
         fig.savefig(report / "clustering.png", dpi=120)
         plt.close(fig)
         names.append("clustering.png")
-    snaps = sorted((run_dir / "snapshots").glob("snap_*.h5"))
+    snaps = rundir.snapshot_paths(run_dir) if fields else []
     if snaps:
-        from gimp_par.run.output import read_snapshot
+        from gimp_par.run.output import read_snapshot, read_snapshot_time
 
         wanted = [0.1, 0.2, 0.3, 0.6]
-        data = [read_snapshot(s) for s in snaps]
-        picks = []
-        for w in wanted:
-            best = min(data, key=lambda d: abs(d["time"] - w))
-            if best not in picks:
-                picks.append(best)
+        times = [read_snapshot_time(s) for s in snaps]
+        chosen = list(dict.fromkeys(
+            min(range(len(snaps)), key=lambda i, w=w: abs(times[i] - w)) for w in wanted))
+        picks = [read_snapshot(snaps[i], grid=False) for i in chosen]
         fig, axes = plt.subplots(len(picks), 1, figsize=(6, 2.0 * len(picks) + 0.5))
         axes = np.atleast_1d(axes)
         for ax, d in zip(axes, picks, strict=True):
@@ -245,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     report = args.report or run_dir / "report"
     report.mkdir(parents=True, exist_ok=True)
     geo = run_geometry(run_dir)
-    plots = [] if args.no_plots else _plots(run_dir, report, geo)
+    pngs = [] if args.no_plots else plots(run_dir, report, geo)
     gates = {
         "front_mm_shifted": (errs["front_mm_shifted"], FRONT_TOLERANCE),
         "height_mm_tau2": (errs["height_mm_tau2"], HEIGHT_TOLERANCE),
@@ -262,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         tol = f"<= {gates[k][1]:.0%}" if k in gates else ""
         val = f"{v:.2%}" if "points" not in k and "its" not in k else f"{v:g}"
         lines.append(f"| {k} | {val} | {tol} |")
-    lines += ["", *[f"![{p}]({p})" for p in plots], ""]
+    lines += ["", *[f"![{p}]({p})" for p in pngs], ""]
     (report / "report.md").write_text("\n".join(lines))
     (report / "errors.json").write_text(json.dumps(errs, indent=2) + "\n")
     for line in lines[4:]:
