@@ -287,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     for line in lines[4:]:
         if line.startswith("|"):
             print(line)
+    for name in ("report.md", *pngs):
+        print(f"wrote {report / name}")
     failed = [k for k, (v, tol) in gates.items() if not (v <= tol)]
     if failed:
         print(f"outside tolerance: {', '.join(failed)}")
