@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.serial_only  # reads the source: nothing depends on the rank count
+
 PACKAGE = Path(__file__).resolve().parents[1] / "gimp_par"
 
 # layer -> the gimp_par layers it may import (docs/design.md)

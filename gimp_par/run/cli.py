@@ -141,8 +141,9 @@ def provenance(argv: list[str], nranks: int, overrides: list[str]) -> dict[str, 
 
 
 def _connect_checkpoints(sim: object, out: object, run_dir: Path) -> None:
-    """Signals stop the run at the next step with a checkpoint; the case's intervals write
-    more; GIMP_PAR_INJECT_FAULT=RANK:STEP makes that rank fail (for the tests)."""
+    """Give the run its output and checkpoint writer; signals stop the run at the next
+    step with a checkpoint; the case's intervals write more; GIMP_PAR_INJECT_FAULT=
+    RANK:STEP makes that rank fail (for the tests)."""
     from gimp_par.run.checkpoint import write_checkpoint
 
     keep = sim.case.output.checkpoints_kept
@@ -152,15 +153,16 @@ def _connect_checkpoints(sim: object, out: object, run_dir: Path) -> None:
         return str(write_checkpoint(s, run_dir, state, out.provenance_json, keep))
 
     def on_signal(signum: int, _frame: object) -> None:
-        sim.checkpoints.signal_seen = signum
+        sim.checkpoints.request_stop(signum)
 
-    sim.checkpoints.writer = writer
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
-    fault = os.environ.get("GIMP_PAR_INJECT_FAULT", "")
-    if fault:
-        rank_s, _, step_s = fault.partition(":")
-        sim.inject_fault = (int(rank_s), int(step_s))
+    fault = None
+    text = os.environ.get("GIMP_PAR_INJECT_FAULT", "")
+    if text:
+        rank_s, _, step_s = text.partition(":")
+        fault = (int(rank_s), int(step_s))
+    sim.connect(out, writer, fault)
 
 
 def _remove_if_empty(run_dir: Path) -> None:
@@ -285,7 +287,6 @@ def main(argv: list[str] | None = None) -> int:
         comm, run_dir, case.source_text, prov, case.nx_cells, case.ny_cells,
         case.grid.cell_size, resume=resume,
     )
-    sim.output = out
     _connect_checkpoints(sim, out, run_dir)
     on, off = sim.modelled_terms()
     n_total = comm.allreduce(sim.parts.n)

@@ -314,6 +314,11 @@ class Checkpoints:
         if not restarted:
             sim.loop.next_checkpoint = self.interval if self.interval > 0 else math.inf
 
+    def request_stop(self, signum: int) -> None:
+        """A signal arrived on this rank (a signal handler's call): every rank stops after
+        the next aligned step's checkpoint (the health all-reduce spreads it)."""
+        self.signal_seen = signum
+
     def wall_clock_due(self) -> bool:
         """Whether this rank's wall clock has passed the next wall-clock checkpoint."""
         return time.perf_counter() >= self.next_wall

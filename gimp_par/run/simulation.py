@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,6 +153,16 @@ class Simulation:
         # before the first solve (a restart replaces both with the checkpoint's)
         self.check_health(0, 0, 0)
         self.loop.max_pressure = self.initial_pressure_bound()
+
+    def connect(self, output: object | None,
+                checkpoint_writer: Callable[[Simulation], str] | None = None,
+                fault: tuple[int, int] | None = None) -> None:
+        """Attach the run's output (run/output.RunOutput: time series, snapshots), the
+        function that writes a checkpoint (collective, returns its path) and, for the
+        tests, a fault to inject ((rank, step): raise on that rank before that step)."""
+        self.output = output
+        self.checkpoints.writer = checkpoint_writer
+        self.inject_fault = fault
 
     # -- the rank layout (gimp_par/domain/balance.py) ------------------------------------------
     def _make_grid(self, ownership: tuple[list[int], list[int]] | None) -> Grid:

@@ -152,6 +152,7 @@ def test_every_kind_of_the_schema_has_its_bad_values() -> None:
     assert len(MESSAGE_CASES) > 100
 
 
+@pytest.mark.serial_only  # pure Python: nothing depends on the rank count
 @pytest.mark.parametrize(("key", "label", "text", "reason"), MESSAGE_CASES,
                          ids=[f"{k}={t}" for k, _, t, _ in MESSAGE_CASES])
 def test_a_bad_value_names_the_key_the_value_and_what_is_wrong(key, label, text, reason):

@@ -390,8 +390,8 @@ def test_a_failed_write_stops_every_rank_and_keeps_earlier_snapshots(comm, share
 
     run_dir = shared_dir / "run"
     sim = Simulation(case, comm)
-    sim.output = Sabotaged(comm, run_dir, case.source_text, {"ranks": comm.size},
-                           case.nx_cells, case.ny_cells, case.grid.cell_size)
+    sim.connect(Sabotaged(comm, run_dir, case.source_text, {"ranks": comm.size},
+                          case.nx_cells, case.ny_cells, case.grid.cell_size))
     with pytest.raises(SimulationError, match="output_failed: writing the snapshot 2"):
         sim.run(progress=False)
     sim.destroy()

@@ -35,7 +35,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     sim = Simulation(case, comm)
     out = RunOutput(comm, run_dir, case.source_text, {"overrides": json.dumps(COARSE)},
                     case.nx_cells, case.ny_cells, case.grid.cell_size)
-    sim.output = out
+    sim.connect(out)
     sim.run(progress=False)
     out.finish("completed", f"{sim.loop.step} steps")
     sim.destroy()
