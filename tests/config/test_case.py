@@ -19,6 +19,9 @@ from gimp_par.config.pressure_solvers import GAMG
 from gimp_par.config.schema_doc import schema_markdown
 from gimp_par.errors import CaseError
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 ROOT = Path(__file__).resolve().parents[2]
 CASES = ROOT / "cases"
 

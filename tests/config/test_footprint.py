@@ -17,6 +17,9 @@ from gimp_par.config.footprint import (
     too_big,
 )
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 CASE = ROOT / "cases/dam_break_cfl.toml"
 
 

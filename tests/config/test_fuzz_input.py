@@ -25,6 +25,9 @@ from gimp_par.config.model import Case
 from gimp_par.config.schema import BOOL, FLOAT, INT, PAIR, QUAD, SCHEMA, STR, Kind
 from gimp_par.errors import CaseError
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 ROOT = Path(__file__).resolve().parents[2]
 BASE_TEXT = (ROOT / "cases" / "dam_break_cfl.toml").read_text()
 BASE = tomllib.loads(BASE_TEXT)

@@ -13,6 +13,9 @@ from gimp_par.domain.boundary import WALL_ENCODING, Boundary, boundary_arrays
 from gimp_par.errors import CaseError
 from gimp_par.kernels.boundary import OPEN, PRESCRIBED
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 BASE = """
 name = "ports"
 [tank]

@@ -5,6 +5,9 @@ import pytest
 
 from gimp_par.kernels import gimp as gk
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 H = 0.1
 NXC, NYC = 12, 9
 LX, LY = NXC * H, NYC * H

@@ -10,6 +10,9 @@ import pytest
 from gimp_par.kernels import sph
 from gimp_par.kernels.boundary import BoundaryArrays
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 RHO, G = 1000.0, 9.8
 
 

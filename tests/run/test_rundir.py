@@ -11,6 +11,9 @@ from helpers import ROOT
 
 from gimp_par.run import rundir
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 
 def _fake_run(path: Path, rows: str = "time,front\n0,0.1\n0.5,0.2\n") -> Path:
     path.mkdir()

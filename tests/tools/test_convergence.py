@@ -13,6 +13,9 @@ from helpers import ROOT
 
 from gimp_par.tools import convergence
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 
 def fake_run(where: Path, name: str, h: float, error: float) -> Path:
     """A finished dam-break run at cell size h whose front and height are the smooth

@@ -10,6 +10,9 @@ import pytest
 from gimp_par.errors import ArgError
 from gimp_par.tools import scaling
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 
 def bench_json(d: Path, ranks: int, ms: float, cells: int, particles: int) -> None:
     phase = {k: {"ms_per_step": 0.0} for k in

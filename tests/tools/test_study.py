@@ -32,6 +32,9 @@ from gimp_par.tools.study import (
     slug_for,
 )
 
+# no MPI here: nothing depends on the rank count, so one rank runs it
+pytestmark = pytest.mark.serial_only
+
 ROOT = Path(__file__).resolve().parents[2]
 BASE = ROOT / "cases" / "dam_break_cfl.toml"
 
