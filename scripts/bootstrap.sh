@@ -4,6 +4,7 @@
 #   system: MPICH, OpenBLAS, parallel HDF5 (apt, only what is missing)
 #   venv:   .venv (override with GIMP_PAR_VENV), with numpy, numba, mpi4py and h5py
 #           built against MPICH, PETSc + petsc4py built from source, and gimp_par itself
+#   numba:  the kernels compiled once into their cache (a 2-rank dam break of 0.01 s)
 #
 # A second run finds everything in place and takes seconds; pip's wheel cache makes a
 # re-install on the same machine fast too. Versions come from scripts/constraints.txt.
@@ -80,5 +81,17 @@ installed_at=$(cd / && "$py" -c 'import gimp_par, os; print(os.path.dirname(os.p
 if [ "$installed_at" != "$root" ]; then
   log "installing gimp_par (editable)"
   "$py" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e "$root"
+fi
+# the numba kernels, compiled once into numba's cache (the __pycache__ folders next to
+# them), so that the first run does not pay for it: a 2-rank dam break of 0.01 s
+if ! ls "$root"/gimp_par/kernels/__pycache__/*.nbi > /dev/null 2>&1; then
+  log "compiling the numba kernels once (about 70 s cold on 2 cores)"
+  warm=$(mktemp -d)
+  if ! (cd "$root" && mpiexec.mpich -n 2 "$py" -m gimp_par cases/dam_break_preset.toml \
+        --set preset=fast --set time.end=0.01 --quiet --out "$warm/run") > "$warm/log" 2>&1; then
+    cat "$warm/log" >&2
+    exit 1
+  fi
+  rm -rf "$warm"
 fi
 log "ready: $venv (${SECONDS}s)"
