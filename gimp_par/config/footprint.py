@@ -85,10 +85,7 @@ def footprint(case: Case, ranks: int) -> Footprint:
     """The memory estimate of `case` on `ranks` ranks (the largest rank's share)."""
     nx, ny = case.nx_cells, case.ny_cells
     px, py = process_grid(ranks, nx, ny)
-    h = case.grid.cell_size
-    reach = max(case.method.sph_radius * case.particles.spacing,
-                case.method.pressure_fit_radius * h)
-    ghost = max(2, math.ceil(reach / h - 1e-12) + 1)  # the grid's ghost layer (cells)
+    ghost = case.ghost_width
     cells = (math.ceil(nx / px) + 2 * ghost) * (math.ceil(ny / py) + 2 * ghost)
     particles = math.ceil(case.n_particles / ranks)
     solver = 0

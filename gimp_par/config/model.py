@@ -293,6 +293,15 @@ class Case:
         return sum(b.n_particles(self.particles.spacing) for b in self.fluid.blocks)
 
     @property
+    def ghost_width(self) -> int:
+        """Ghost layer of the grid (cells): G2P's 2 cells, or the farther of the SPH radius
+        and the pressure fit radius, plus one."""
+        h = self.grid.cell_size
+        reach = max(self.method.sph_radius * self.particles.spacing,
+                    self.method.pressure_fit_radius * h)
+        return max(2, math.ceil(reach / h - 1e-12) + 1)
+
+    @property
     def has_viscosity(self) -> bool:
         """True if the viscous term is modelled (viscosity > 0)."""
         return self.fluid.viscosity > 0.0

@@ -100,9 +100,8 @@ class Boundary:
                  ports: tuple[Port, ...], obstacles: tuple[Obstacle, ...], spacing: float,
                  first_inflow_id: int) -> None:
         self.nxc, self.nyc, self.h, self.spacing = nxc, nyc, h, spacing
+        # the kernels' view; set_step updates the inflow faces' velocity in it, in place
         self.arrays = boundary_arrays(nxc, nyc, walls, obstacles)
-        # the arrays themselves: set_step updates the inflow faces' velocity in place
-        self.kind, self.velocity = self.arrays.kind, self.arrays.velocity
         self.first_inflow_id = first_inflow_id
         per_cell = round(h / spacing)
         inflows = []
@@ -128,6 +127,16 @@ class Boundary:
         return cls(case.nx_cells, case.ny_cells, case.grid.cell_size,
                    (w.left, w.right, w.bottom, w.top), case.ports, case.obstacles,
                    case.particles.spacing, first_inflow_id)
+
+    @property
+    def kind(self) -> np.ndarray:
+        """The face kinds [side, k] (OPEN or PRESCRIBED)."""
+        return self.arrays.kind
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """The prescribed face velocities [side, k] (m/s)."""
+        return self.arrays.velocity
 
     @property
     def closed(self) -> bool:

@@ -16,7 +16,6 @@ dam break on 2 ranks (docs/performance.md).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -299,7 +298,3 @@ class Grid:
         ):
             obj.destroy()
 
-
-def ghost_width_for(h: float, sph_radius_m: float) -> int:
-    """Ghost width (cells) covering G2P (2 cells) and the SPH pressure fit radius."""
-    return max(2, math.ceil(sph_radius_m / h - 1e-12) + 1)

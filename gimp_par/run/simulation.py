@@ -23,7 +23,7 @@ from gimp_par.config.model import Case
 from gimp_par.config.pressure_solvers import AUTO, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import Boundary
-from gimp_par.domain.grid import Grid, ghost_width_for
+from gimp_par.domain.grid import Grid
 from gimp_par.domain.particles import (
     FLOAT_FIELDS,
     INT_FIELDS,
@@ -95,7 +95,6 @@ class Simulation:
         s = case.particles.spacing
         sph_radius = case.method.sph_radius * s
         fit_radius = case.method.pressure_fit_radius * h
-        self._ghost_width = ghost_width_for(h, max(sph_radius, fit_radius))
         blocks = case.fluid.blocks
         # inflow ids continue after every id the seeding reserves (wavy blocks skip some)
         self.boundary = Boundary.from_case(case, seeded_id_count(blocks, s))
@@ -168,7 +167,7 @@ class Simulation:
     def _make_grid(self, ownership: tuple[list[int], list[int]] | None) -> Grid:
         case = self.case
         return Grid(self.comm, case.nx_cells, case.ny_cells, case.grid.cell_size,
-                    self.boundary.arrays, self._ghost_width, ownership)
+                    self.boundary.arrays, case.ghost_width, ownership)
 
     def _make_solvers(self) -> None:
         """The exchanger, pressure solver and stepper of `self.grid` (collective)."""
