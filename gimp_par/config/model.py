@@ -61,6 +61,21 @@ class ParticleSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class PorousZone:
+    """TEMPORARY (the config branch brings the real one)."""
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    porosity: float
+    closure: str
+    linear: float
+    quadratic: float
+    added_mass: float
+    d50: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class Block:
     """A rectangle of fluid `[x0, x1] x [y0, y1]` (m) with initial velocity `(u, v)` (m/s)."""
 
@@ -270,6 +285,7 @@ class Case:
     preset_values: tuple[tuple[str, Any], ...] = ()  # (dotted key, value) the preset set
     parallel: ParallelSpec = ParallelSpec()
     ports: tuple[Port, ...] = ()  # inflow and outflow segments, inflows first
+    porous: tuple[PorousZone, ...] = ()
 
     @property
     def nx_cells(self) -> int:

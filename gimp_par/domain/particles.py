@@ -18,6 +18,7 @@ from mpi4py import MPI
 from gimp_par.config.model import Block
 from gimp_par.domain.grid import Grid
 from gimp_par.kernels.motion import compact, pack_near_box, particle_owners
+from gimp_par.kernels.porous import particle_resistance
 
 FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol")
 INT_FIELDS = ("gid", "mat")
@@ -121,13 +122,16 @@ def seeded_id_count(blocks: Sequence[Block], spacing: float) -> int:
 
 
 def seed_blocks(grid: Grid, blocks: Sequence[Block], spacing: float, density: float,
-                material: int = MAT_FLUID) -> Particles:
+                material: int = MAT_FLUID, zones: np.ndarray | None = None) -> Particles:
     """Particles on the lattice `((k + 1/2) s, (m + 1/2) s)` inside each block (the case's
     blocks: their lattice range and wavy top, config/model.py), this rank's cells, with
     material id `material`.
 
     Global ids follow the block order, then rows, then columns, so they do not depend on
-    the rank count. Mass = density * s^2 and volume = s^2 per unit depth.
+    the rank count. Mass = density * n * s^2 and (fluid) volume = n * s^2 per unit
+    depth, n the porosity of the particle's lattice square: 1 outside the porous
+    `zones` (rows of kernels/porous.py; None = none), so a porous cell receives the
+    mass of its pore water, n rho h^2 (docs/method.md, "Porous media").
     """
     s, h = spacing, grid.h
     box = grid.owned_cells
@@ -163,8 +167,12 @@ def seed_blocks(grid: Grid, blocks: Sequence[Block], spacing: float, density: fl
                 tu, tv = taylor_green_velocity(b, floats[:, 0], floats[:, 1])
                 floats[:, 2] += tu
                 floats[:, 3] += tv
-            floats[:, 5] = density * s * s
-            floats[:, 6] = s * s
+            share = np.ones(cnt)
+            if zones is not None and zones.shape[0]:
+                particle_resistance(floats[:, 0], floats[:, 1], cnt, 0.5 * s, zones, share,
+                                    np.empty(0), np.empty(0), np.empty(0))
+            floats[:, 5] = density * s * s * share
+            floats[:, 6] = s * s * share
             ints = np.zeros((cnt, 2), np.int64)
             ints[:, 0] = offset + (M - m0) * nk + (K - k0)
             ints[:, 1] = material

@@ -45,9 +45,10 @@ from gimp_par.config.pressure_solvers import DEFAULT, DIRECT, GAMG, solver_kind
 from gimp_par.domain import balance
 from gimp_par.domain.boundary import is_closed
 from gimp_par.domain.grid import Box, Grid
+from gimp_par.domain.porous import PorousMedium
 from gimp_par.errors import SimulationError
 from gimp_par.kernels import fill as kfill
-from gimp_par.kernels import poisson
+from gimp_par.kernels import poisson, porous
 from gimp_par.kernels.gimp import N_STATE_FIELDS
 from gimp_par.memory import MIB, rank_memory_bytes
 from gimp_par.method.band import PressureBand
@@ -225,6 +226,9 @@ class PressureSolver:
         self._band_changed = False
         self._full_pass = True  # compute_faces and project cover every face this step
         self.ksp: PETSc.KSP | None = None
+        # the rigid porous medium (gimp_par/domain/porous.py), None without porous zones
+        self.porous: PorousMedium | None = None
+        self._porous_nodes = grid.ghost_nodes  # the nodes porous_faces rewrote last
 
     def _new_ksp(self, A: PETSc.Mat) -> PETSc.KSP:
         """The main KSP (CG + GAMG by default) under the options prefix `pressure_`."""
@@ -271,6 +275,12 @@ class PressureSolver:
             nodes.i0 - gi0,
             nodes.i1 - gi0,
         )
+        if self.porous is not None:
+            porous.porous_faces(acc, prev, self.faces, self.porous.nodes, gi0, gj0, g.nxc,
+                                g.nyc, g.h, air_mass, dt, g.boundary, nodes.j0 - gj0,
+                                nodes.j1 - gj0, nodes.i0 - gi0, nodes.i1 - gi0,
+                                self.porous.inv_d)
+            self._porous_nodes = nodes
         return self.faces
 
     def band_state(self) -> np.ndarray | None:
@@ -435,6 +445,12 @@ class PressureSolver:
             self.band is not None,
             state,
         )
+        if self.porous is not None:
+            porous.pore_velocities(state, self.porous.nodes, gi0, gj0, n.i0, n.i1, n.j0,
+                                   n.j1, g.nxc, g.nyc, g.boundary)
+            f = self._porous_nodes
+            porous.pore_predictor(self.faces, self.porous.nodes, g.nxc, g.nyc, gi0, gj0,
+                                  f.j0 - gj0, f.j1 - gj0, f.i0 - gi0, f.i1 - gi0)
 
     def destroy(self) -> None:
         """Free PETSc objects (collective)."""

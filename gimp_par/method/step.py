@@ -25,6 +25,7 @@ from mpi4py import MPI
 
 from gimp_par.domain.grid import Grid
 from gimp_par.domain.particles import Exchanger, Particles
+from gimp_par.domain.porous import PorousMedium
 from gimp_par.kernels import gimp, poisson, sph
 from gimp_par.kernels.boundary import OPEN
 from gimp_par.kernels.gimp import N_P2G_FIELDS, N_STATE_FIELDS
@@ -114,6 +115,8 @@ class Stepper:
         self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
         self.clip_negative = True
         self.light_ref = light_phase_reference(g, physics.gravity)
+        # the rigid porous medium (gimp_par/domain/porous.py), None without porous zones
+        self.porous: PorousMedium | None = None
         # state of the previous step starts at rest
         g.local_view(g.state_local, N_STATE_FIELDS)[...] = 0.0
 
@@ -173,6 +176,34 @@ class Stepper:
         np.subtract(v1, v0, out=mv)
         mv += p.v[:n]
         return mu, mv, int(bad)
+
+    def inverse_denominators(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`1 / D` of the implicit drag and added mass for this rank's particles, per
+        velocity component: the PIC interpolation (G2P's weights and flags) of the faces'
+        `1 / D_f` (kernels/porous.porous_faces; 1 in clear fluid). The SPH impulse of
+        eq. 8 is scaled by it, so that it cancels the grid's `S(dt G p / (rho D))` in
+        still water on either side of a zone edge (docs/method.md, "Porous media")."""
+        assert self.porous is not None
+        g, p = self.grid, self.parts
+        n = p.n
+        work = self._work.get("inv_d_state")
+        if work is None or work.shape != state.shape:
+            work = np.zeros_like(state)
+            self._work["inv_d_state"] = work
+        inv_d = self.porous.inv_d
+        work[..., gimp.S_UNEW] = inv_d[..., 0]
+        work[..., gimp.S_UOLD] = inv_d[..., 0]
+        work[..., gimp.S_UW] = state[..., gimp.S_UW]
+        work[..., gimp.S_VNEW] = inv_d[..., 1]
+        work[..., gimp.S_VOLD] = inv_d[..., 1]
+        work[..., gimp.S_VW] = state[..., gimp.S_VW]
+        iu, iv = self.work("inv_d_u", n), self.work("inv_d_v", n)
+        ones = self.work("ones", n)
+        ones[:] = 1.0
+        gi0, gj0 = g.origin
+        gimp.g2p(p.x, p.y, ones, ones, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc,
+                 work, 0.0, iu, iv)
+        return iu, iv
 
     def _gauge_closed(self, state: np.ndarray) -> None:
         """Pressure gauge of a closed tank (the solve fixes no level; docs/method.md):
@@ -263,6 +294,11 @@ class Stepper:
             allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
             t0 = T.add("ghosts", t0)
             n_all = allp["x"].size
+            if self.porous is not None:
+                # eq. 7's V_b is the particle's share of the whole space, its fluid
+                # volume over the porosity there (docs/method.md, "Porous media")
+                allp["vol"] /= self.porous.particle_porosity(allp["x"], allp["y"],
+                                                             self.half_width)
             if self.clip_negative:
                 # eq. 7 repels only with positive pressure; negative pressure would attract
                 # particles (tensile instability), so it enters the SPH term as 0
@@ -315,6 +351,12 @@ class Stepper:
             )
             gxa *= self.grad_factor
             gya *= self.grad_factor
+            if self.porous is not None:
+                # the SPH impulse meets the drag and added mass as the grid's does:
+                # divided by D (kernels/porous.py)
+                iu, iv = self.inverse_denominators(state)
+                gxa *= iu
+                gya *= iv
             t0 = T.add("sph", t0)
         else:
             gxa[:] = 0.0

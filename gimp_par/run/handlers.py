@@ -28,11 +28,13 @@ from gimp_par.kernels.gimp import (
     F_MV,
     N_P2G_FIELDS,
     N_STATE_FIELDS,
+    S_MC,
     S_P,
     S_UNEW,
     S_VNEW,
 )
 from gimp_par.kernels.poisson import max_divergence
+from gimp_par.kernels.porous import P_NC, max_flux_divergence
 from gimp_par.run import diagnostics as diag
 from gimp_par.run.health import (
     ENERGY_GROWTH_LIMIT,
@@ -87,6 +89,10 @@ def timeseries_row(sim: Simulation, wall_elapsed: float) -> dict[str, float | in
     front, height = diag.front_and_height(comm, p.x, p.y, g.h, 0.5 * c.particles.spacing)
     ke, pe, mass = diag.energies(comm, p.mass, p.x, p.y, p.u, p.v, c.physics.gravity)
     state = g.local_view(g.state_local, N_STATE_FIELDS)
+    if sim.porous is not None:
+        # a porous cell's full mass is that of its pore water, n rho h^2
+        state = state.copy()
+        state[..., S_MC] /= sim.porous.nodes[..., P_NC]
     oc = g.owned_cells
     owned = (oc.i0, oc.i1, oc.j0, oc.j1)
     spread, n_int, density = diag.mass_spread(
@@ -163,9 +169,13 @@ class TimeSeries:
         state = g.local_view(g.state_local, N_STATE_FIELDS)
         oc = g.owned_cells
         gi0, gj0 = g.origin
-        lp.max_div = (
-            max_divergence(state, gi0, gj0, oc.i0, oc.i1, oc.j0, oc.j1, g.h) if lp.step else 0.0
-        )
+        if not lp.step:
+            lp.max_div = 0.0
+        elif sim.porous is not None:  # the projection makes div(n v) zero
+            lp.max_div = max_flux_divergence(state, sim.porous.nodes, gi0, gj0, oc.i0, oc.i1,
+                                             oc.j0, oc.j1, g.h)
+        else:
+            lp.max_div = max_divergence(state, gi0, gj0, oc.i0, oc.i1, oc.j0, oc.j1, g.h)
         row = timeseries_row(sim, wall_elapsed)
         self.last_row = row
         self.check_energy(sim, row)

@@ -32,6 +32,7 @@ from gimp_par.domain.particles import (
     seed_blocks,
     seeded_id_count,
 )
+from gimp_par.domain.porous import PorousMedium, zone_array
 from gimp_par.errors import SimulationError
 from gimp_par.kernels.gimp import sort_key
 from gimp_par.kernels.motion import fastest_speed
@@ -100,7 +101,10 @@ class Simulation:
         self.boundary = Boundary.from_case(case, seeded_id_count(blocks, s))
         self.grid = self._make_grid(None)
         self._petsc_procs = self.grid.proc_sizes  # PETSc's process grid for this tank
-        self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density)
+        # the porous zones' rows (kernels/porous.py), None without any
+        self.porous_zones = zone_array(case.porous) if case.porous else None
+        self.parts: Particles = seed_blocks(self.grid, blocks, s, case.fluid.density,
+                                            zones=self.porous_zones)
         # pressure.solver = "auto": the run's case names the solver it picked (the same on
         # every rank, and again on a restart: it sees the seeded particles)
         self.solver_choice = ""
@@ -185,6 +189,9 @@ class Simulation:
             solver=case.pressure.solver,
             options=PressureOptions(case.pressure.petsc_options, case.pressure.solver))
         self.stepper = Stepper(self.grid, self.parts, self.exchanger, self.solver, self.physics)
+        self.porous = (PorousMedium(self.grid, case.porous, case.particles.spacing)
+                       if case.porous else None)
+        self.solver.porous = self.stepper.porous = self.porous
 
     def rebalance(self) -> bool:
         """Re-split the tank if `parallel.load_balance = "particles"` and a split of less

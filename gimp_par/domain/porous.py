@@ -1,0 +1,88 @@
+"""The rigid porous medium on one rank's grid: the zones' porosity and resistance on
+the local (ghosted) faces and cells (docs/method.md, "Porous media").
+
+Built from the case's `[[porous]]` zones (config/model.PorousZone) and the grid's
+geometry only, so every rank computes the same values for the nodes it shares: the
+fields need no communication. The kernels are in gimp_par/kernels/porous.py.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from gimp_par.domain.grid import Grid
+from gimp_par.kernels import porous as kp
+
+
+def zone_array(zones: Sequence[object]) -> np.ndarray:
+    """The zones as rows (x0, x1, y0, y1 m, porosity, linear 1/s, quadratic 1/m, added
+    mass) for the kernels (kernels/porous.py, Z_*)."""
+    rows = np.zeros((len(zones), kp.N_ZONE_FIELDS))
+    for k, z in enumerate(zones):
+        rows[k] = (z.x0, z.x1, z.y0, z.y1, z.porosity, z.linear, z.quadratic, z.added_mass)
+    return rows
+
+
+def _cover(zones: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray,
+           y1: np.ndarray, spacing: float) -> np.ndarray:
+    """kernels.porous.lattice_cover over arrays of boxes (broadcast): (..., 4)."""
+    x0, x1, y0, y1 = np.broadcast_arrays(x0, x1, y0, y1)
+    out = np.zeros((*x0.shape, 4))
+    flat = out.reshape(-1, 4)
+    for k, box in enumerate(zip(x0.ravel(), x1.ravel(), y0.ravel(), y1.ravel(),
+                                strict=True)):
+        flat[k] = kp.lattice_cover(zones, *box, spacing)
+    return out
+
+
+class PorousMedium:
+    """Porosity and resistance of the zones on `grid`'s local ghosted nodes.
+
+    `nodes` (gny, gnx, N_POROUS_FIELDS): per u face and v face the porosity, linear A
+    (1/s), quadratic B (1/m) and added mass of the face's `h x h` control volume (the
+    part inside the tank), then the cell's porosity (kernels/porous.py, P_*), each as
+    the particle lattice of `spacing` (m) resolves the zones (kernels/porous.lattice_cover).
+    `zones`: the rows for the particle kernels.
+    """
+
+    def __init__(self, grid: Grid, zones: Sequence[object], spacing: float) -> None:
+        self.zones = zone_array(zones)
+        g, h = grid, grid.h
+        lx, ly = g.nxc * h, g.nyc * h
+        gi0, gj0 = g.origin
+        gny, gnx = g.ghost_nodes.shape
+        i = (gi0 + np.arange(gnx, dtype=np.float64))[None, :]
+        j = (gj0 + np.arange(gny, dtype=np.float64))[:, None]
+        nodes = np.zeros((gny, gnx, kp.N_POROUS_FIELDS))
+
+        def clip(a: np.ndarray, top: float) -> np.ndarray:
+            return np.clip(a, 0.0, top)
+
+        nodes[..., kp.P_NU:kp.P_NU + 4] = _cover(
+            self.zones, clip((i - 0.5) * h, lx), clip((i + 0.5) * h, lx),
+            clip(j * h, ly), clip((j + 1.0) * h, ly), spacing)
+        nodes[..., kp.P_NV:kp.P_NV + 4] = _cover(
+            self.zones, clip(i * h, lx), clip((i + 1.0) * h, lx),
+            clip((j - 0.5) * h, ly), clip((j + 0.5) * h, ly), spacing)
+        nodes[..., kp.P_NC] = _cover(
+            self.zones, clip(i * h, lx), clip((i + 1.0) * h, lx),
+            clip(j * h, ly), clip((j + 1.0) * h, ly), spacing)[..., 0]
+        self.nodes = nodes
+        # 1 / D of each face's implicit drag and added mass (kernels/porous.porous_faces)
+        self.inv_d = np.ones((gny, gnx, 2))
+
+    def cell_porosity(self, grid: Grid) -> np.ndarray:
+        """The owned cells' porosity, (rows, columns) of grid.owned_cells."""
+        oc, (gi0, gj0) = grid.owned_cells, grid.origin
+        return self.nodes[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, kp.P_NC]
+
+    def particle_porosity(self, x: np.ndarray, y: np.ndarray, half_width: float
+                          ) -> np.ndarray:
+        """The porosity of the particles' domains (squares of half-width m about x, y)."""
+        out = np.empty(x.size)
+        empty = np.empty(0)
+        kp.particle_resistance(x, y, x.size, half_width, self.zones, out, empty, empty,
+                               empty)
+        return out

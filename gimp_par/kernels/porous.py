@@ -1,0 +1,333 @@
+"""Numba kernels of the rigid porous medium (no MPI; docs/method.md, "Porous media").
+
+The pore fluid obeys, per unit fluid mass, with u the pore velocity the particles carry,
+U = n u the Darcy (superficial) velocity and p the intrinsic pressure,
+
+    (1 + C) Du/Dt = g - grad p / rho + nu lap u - (a U + b |U| U),   div(n u) = 0.
+
+On the MAC grid each face carries its porosity n_f and the resistance of its control
+volume as `A_f u + B_f |u| u` per unit fluid mass (A_f = a n, B_f = b n^2 in a uniform
+zone) and its added mass C_f (gimp_par/domain/porous.py averages them over the face's
+square). The drag and the added mass are implicit with the speed of v^n:
+
+    D_f v^{n+1} = (1 + C_f) v^n + dt (g + nu lap v^n) - dt grad p / rho_f,
+    D_f = 1 + C_f + dt (A_f + B_f |v^n|)
+
+(weighted by the face's fluid share m_f / (m_f + m_a): no drag on the light phase).
+In the Darcy velocity w = n v the constraint is div w = 0 and the step is the
+unchanged projection `w = w** - dt / rho_eff grad p` with w** = n v**, v** the
+predictor above and rho_eff = rho_f D_f / n_f: `porous_faces` rewrites the faces of
+`kernels/poisson.face_velocities` into that form, the solve and `poisson.project` run as
+without porosity, and `pore_velocities` divides the projected w by n_f. The matrix
+coefficients `rho0 n_f / (rho_f D_f)` stay positive: the system stays symmetric
+positive definite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from gimp_par.kernels.boundary import PRESCRIBED, BoundaryArrays
+from gimp_par.kernels.gimp import F_MU, F_MV, F_PU, F_PV, S_UNEW, S_VNEW
+from gimp_par.kernels.poisson import (
+    FA_RHO_U,
+    FA_RHO_V,
+    FA_UOLD,
+    FA_USTAR,
+    FA_VOLD,
+    FA_VSTAR,
+    prev_mix,
+    u_face_solid,
+    v_face_solid,
+)
+
+# fields of the porous node array (gny, gnx, N_POROUS_FIELDS): per u face, per v face
+# (porosity, linear A 1/s, quadratic B 1/m, added mass C), then the cell's porosity
+P_NU, P_AU, P_BU, P_CU, P_NV, P_AV, P_BV, P_CV, P_NC = range(9)
+N_POROUS_FIELDS = 9
+# columns of a zone row: rectangle (m), porosity, a (1/s), b (1/m), added mass
+Z_X0, Z_X1, Z_Y0, Z_Y1, Z_N, Z_A, Z_B, Z_C = range(8)
+N_ZONE_FIELDS = 8
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _porous(por: np.ndarray, jl: int, il: int, fn: int) -> bool:
+    """Whether the face's porosity or resistance differs from clear fluid."""
+    return (por[jl, il, fn] != 1.0 or por[jl, il, fn + 1] != 0.0
+            or por[jl, il, fn + 2] != 0.0 or por[jl, il, fn + 3] != 0.0)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def porous_faces(
+    acc: np.ndarray,
+    prev: np.ndarray,
+    faces: np.ndarray,
+    por: np.ndarray,
+    gi0: int,
+    gj0: int,
+    nxc: int,
+    nyc: int,
+    h: float,
+    air_mass: float,
+    dt: float,
+    bnd: BoundaryArrays,
+    jl0: int,
+    jl1: int,
+    il0: int,
+    il1: int,
+    inv_d: np.ndarray,
+) -> None:
+    """Rewrite the faces of `poisson.face_velocities` (same local node range; -1: to the
+    end) for the porous medium: the light phase's floor `n_f air_mass` (kg per unit
+    depth), v^n with it, the implicit drag and added mass, and the Darcy form w** = n v**,
+    rho_eff = rho_f D_f / n_f of the projection (module docstring). Clear faces are left
+    as they are. A prescribed face keeps its velocity (w = n v_wall). `inv_d` (gny, gnx,
+    2): 1 / D_f of each rewritten u and v face (the others keep theirs: 1 for clear and
+    prescribed faces), which G2P carries to the particles' SPH impulse.
+
+    The speed |v^n| of a u face takes the mean of the P2G mixture v of its four v faces
+    (and conversely), from acc and prev only: the result does not depend on the order or
+    the range of the loop (the rank split).
+    """
+    bkind, obstacles = bnd.kind, bnd.obstacles
+    has_obstacles = obstacles.shape[0] > 0
+    gny, gnx = acc.shape[0], acc.shape[1]
+    h2 = h * h
+    for jl in range(jl0, gny if jl1 < 0 else jl1):
+        j = gj0 + jl
+        for il in range(il0, gnx if il1 < 0 else il1):
+            i = gi0 + il
+            # ---- u face (i, j)
+            if i <= nxc and j < nyc and _porous(por, jl, il, P_NU):
+                n = por[jl, il, P_NU]
+                wall = ((i == 0 and bkind[0, j] == PRESCRIBED)
+                        or (i == nxc and bkind[1, j] == PRESCRIBED)
+                        or (has_obstacles and u_face_solid(i, j, obstacles)))
+                if wall:
+                    faces[jl, il, FA_USTAR] *= n
+                else:
+                    m = acc[jl, il, F_MU]
+                    incr = faces[jl, il, FA_USTAR] - faces[jl, il, FA_UOLD]
+                    floor = n * air_mass
+                    m_air = floor - m if m < floor else 0.0
+                    u_old = (acc[jl, il, F_PU] + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
+                    vs = 0.0
+                    k = 0
+                    for dj in range(2):
+                        jj = jl + dj
+                        if jj >= gny or j + dj > nyc:
+                            continue
+                        for di in range(-1, 1):
+                            ii = il + di
+                            if ii < 0 or i + di < 0 or i + di >= nxc:
+                                continue
+                            vs += prev_mix(acc, prev, jj, ii, F_MV, F_PV, S_VNEW, air_mass)
+                            k += 1
+                    vbar = vs / k if k > 0 else 0.0
+                    speed = math.sqrt(u_old * u_old + vbar * vbar)
+                    share = m / (m + m_air)
+                    cm = share * por[jl, il, P_CU]
+                    d = 1.0 + cm + dt * share * (por[jl, il, P_AU] + por[jl, il, P_BU] * speed)
+                    faces[jl, il, FA_UOLD] = u_old
+                    faces[jl, il, FA_USTAR] = n * ((1.0 + cm) * u_old + incr) / d
+                    faces[jl, il, FA_RHO_U] = (m + m_air) * d / (n * n * h2)
+                    inv_d[jl, il, 0] = 1.0 / d
+            # ---- v face (i, j)
+            if i < nxc and j <= nyc and _porous(por, jl, il, P_NV):
+                n = por[jl, il, P_NV]
+                wall = ((j == 0 and bkind[2, i] == PRESCRIBED)
+                        or (j == nyc and bkind[3, i] == PRESCRIBED)
+                        or (has_obstacles and v_face_solid(i, j, obstacles)))
+                if wall:
+                    faces[jl, il, FA_VSTAR] *= n
+                else:
+                    m = acc[jl, il, F_MV]
+                    incr = faces[jl, il, FA_VSTAR] - faces[jl, il, FA_VOLD]
+                    floor = n * air_mass
+                    m_air = floor - m if m < floor else 0.0
+                    v_old = (acc[jl, il, F_PV] + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
+                    us = 0.0
+                    k = 0
+                    for dj in range(-1, 1):
+                        jj = jl + dj
+                        if jj < 0 or j + dj < 0 or j + dj >= nyc:
+                            continue
+                        for di in range(2):
+                            ii = il + di
+                            if ii >= gnx or i + di > nxc:
+                                continue
+                            us += prev_mix(acc, prev, jj, ii, F_MU, F_PU, S_UNEW, air_mass)
+                            k += 1
+                    ubar = us / k if k > 0 else 0.0
+                    speed = math.sqrt(v_old * v_old + ubar * ubar)
+                    share = m / (m + m_air)
+                    cm = share * por[jl, il, P_CV]
+                    d = 1.0 + cm + dt * share * (por[jl, il, P_AV] + por[jl, il, P_BV] * speed)
+                    faces[jl, il, FA_VOLD] = v_old
+                    faces[jl, il, FA_VSTAR] = n * ((1.0 + cm) * v_old + incr) / d
+                    faces[jl, il, FA_RHO_V] = (m + m_air) * d / (n * n * h2)
+                    inv_d[jl, il, 1] = 1.0 / d
+
+
+@nb.njit(cache=True, error_model="numpy")
+def pore_velocities(
+    state: np.ndarray,
+    por: np.ndarray,
+    gi0: int,
+    gj0: int,
+    ni0: int,
+    ni1: int,
+    nj0: int,
+    nj1: int,
+    nxc: int,
+    nyc: int,
+    bnd: BoundaryArrays,
+) -> None:
+    """The projected Darcy velocities w of `poisson.project` (state: the same owned block
+    for nodes `[ni0, ni1) x [nj0, nj1)`) to pore velocities w / n_f, in place. Prescribed
+    faces hold their velocity already (poisson.project writes it, not w)."""
+    bkind, obstacles = bnd.kind, bnd.obstacles
+    has_obstacles = obstacles.shape[0] > 0
+    for j in range(nj0, nj1):
+        jl = j - gj0
+        for i in range(ni0, ni1):
+            il = i - gi0
+            so = state[j - nj0, i - ni0]
+            if i <= nxc and j < nyc and por[jl, il, P_NU] != 1.0:
+                wall = ((i == 0 and bkind[0, j] == PRESCRIBED)
+                        or (i == nxc and bkind[1, j] == PRESCRIBED)
+                        or (has_obstacles and u_face_solid(i, j, obstacles)))
+                if not wall:
+                    so[S_UNEW] /= por[jl, il, P_NU]
+            if i < nxc and j <= nyc and por[jl, il, P_NV] != 1.0:
+                wall = ((j == 0 and bkind[2, i] == PRESCRIBED)
+                        or (j == nyc and bkind[3, i] == PRESCRIBED)
+                        or (has_obstacles and v_face_solid(i, j, obstacles)))
+                if not wall:
+                    so[S_VNEW] /= por[jl, il, P_NV]
+
+
+@nb.njit(cache=True, error_model="numpy")
+def pore_predictor(faces: np.ndarray, por: np.ndarray, nxc: int, nyc: int, gi0: int,
+                   gj0: int, jl0: int, jl1: int, il0: int, il1: int) -> None:
+    """The faces' predictor back from the Darcy form w** = n v** to the pore velocity v**
+    (in place, after the solve; the same local node range as porous_faces): G2P's
+    pressure impulse `v** - v^{n+1}` (kernels/gimp.g2p_with_increment) is a pore
+    velocity's. Prescribed faces too (their n v_wall back to v_wall)."""
+    gny, gnx = faces.shape[0], faces.shape[1]
+    for jl in range(jl0, gny if jl1 < 0 else jl1):
+        j = gj0 + jl
+        for il in range(il0, gnx if il1 < 0 else il1):
+            i = gi0 + il
+            if i <= nxc and j < nyc and _porous(por, jl, il, P_NU):
+                faces[jl, il, FA_USTAR] /= por[jl, il, P_NU]
+            if i < nxc and j <= nyc and _porous(por, jl, il, P_NV):
+                faces[jl, il, FA_VSTAR] /= por[jl, il, P_NV]
+
+
+@nb.njit(cache=True, error_model="numpy")
+def max_flux_divergence(
+    state: np.ndarray, por: np.ndarray, gi0: int, gj0: int, ci0: int, ci1: int, cj0: int,
+    cj1: int, h: float
+) -> float:
+    """Largest |div(n v)| (1/s) of the projected velocities over the owned cells (ghosted
+    state and porous arrays): what the projection makes 0 in a porous medium."""
+    worst = 0.0
+    for j in range(cj0, cj1):
+        jl = j - gj0
+        for i in range(ci0, ci1):
+            il = i - gi0
+            d = (
+                state[jl, il + 1, S_UNEW] * por[jl, il + 1, P_NU]
+                - state[jl, il, S_UNEW] * por[jl, il, P_NU]
+                + state[jl + 1, il, S_VNEW] * por[jl + 1, il, P_NV]
+                - state[jl, il, S_VNEW] * por[jl, il, P_NV]
+            ) / h
+            if abs(d) > worst:
+                worst = abs(d)
+    return worst
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def box_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
+              ) -> tuple[float, float, float, float]:
+    """Porosity n, linear A (1/s), quadratic B (1/m) and added mass C of the box
+    [x0, x1] x [y0, y1] (m) over the zones (rows of N_ZONE_FIELDS; outside them clear
+    fluid, n = 1): n the area mean, the resistance per unit fluid mass of a Darcy flux
+    uniform over the box `A u + B |u| u` (u = U / n the box's pore velocity):
+    A = sum_z phi_z n_z a_z, B = n sum_z phi_z n_z b_z, C = sum_z phi_z n_z c_z / n, phi_z
+    the share of the box in zone z. A box of no area is clear (1, 0, 0, 0)."""
+    area = (x1 - x0) * (y1 - y0)
+    if area <= 0.0:
+        return 1.0, 0.0, 0.0, 0.0
+    fluid = 1.0
+    a = 0.0
+    b = 0.0
+    c = 0.0
+    for z in range(zones.shape[0]):
+        wx = min(x1, zones[z, Z_X1]) - max(x0, zones[z, Z_X0])
+        wy = min(y1, zones[z, Z_Y1]) - max(y0, zones[z, Z_Y0])
+        if wx <= 0.0 or wy <= 0.0:
+            continue
+        phi = wx * wy / area
+        nz = zones[z, Z_N]
+        fluid += phi * (nz - 1.0)
+        a += phi * nz * zones[z, Z_A]
+        b += phi * nz * zones[z, Z_B]
+        c += phi * nz * zones[z, Z_C]
+    return fluid, a, fluid * b, c / fluid
+
+
+@nb.njit(cache=True, error_model="numpy")
+def particle_resistance(x: np.ndarray, y: np.ndarray, n: int, half_width: float,
+                        zones: np.ndarray, out_n: np.ndarray, out_a: np.ndarray,
+                        out_b: np.ndarray, out_c: np.ndarray) -> None:
+    """box_cover of each particle's domain (the square of half-width `half_width` m
+    about (x, y)): its porosity and resistance, into out_* (out_a/b/c may be empty
+    arrays: only the porosity is then written)."""
+    full = out_a.size >= n
+    for p in range(n):
+        nn, a, b, c = box_cover(zones, x[p] - half_width, x[p] + half_width,
+                                y[p] - half_width, y[p] + half_width)
+        out_n[p] = nn
+        if full:
+            out_a[p] = a
+            out_b[p] = b
+            out_c[p] = c
+
+
+@nb.njit(cache=True, error_model="numpy")
+def lattice_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float,
+                  spacing: float) -> tuple[float, float, float, float]:
+    """box_cover of the box [x0, x1] x [y0, y1] (m) as the seeded particles see it:
+    each square `[k s, (k + 1) s] x [m s, (m + 1) s]` of the particle lattice carries
+    its own box_cover (the seeding gives its particle that porosity's mass,
+    domain/particles.seed_blocks), and the box averages them by area. The P2G mass of
+    water at rest on the lattice is then exactly `n rho h^2` on every face, also where a
+    zone's edge cuts the lattice squares (no spurious buoyancy at the edge)."""
+    area = (x1 - x0) * (y1 - y0)
+    if area <= 0.0:
+        return 1.0, 0.0, 0.0, 0.0
+    fluid = 0.0
+    a = 0.0
+    b = 0.0
+    c = 0.0
+    for k in range(int(math.floor(x0 / spacing)), int(math.ceil(x1 / spacing))):
+        wx = min(x1, (k + 1) * spacing) - max(x0, k * spacing)
+        if wx <= 0.0:
+            continue
+        for m in range(int(math.floor(y0 / spacing)), int(math.ceil(y1 / spacing))):
+            wy = min(y1, (m + 1) * spacing) - max(y0, m * spacing)
+            if wy <= 0.0:
+                continue
+            w = wx * wy / area
+            nn, aa, bb, cc = box_cover(zones, k * spacing, (k + 1) * spacing, m * spacing,
+                                       (m + 1) * spacing)
+            fluid += w * nn
+            a += w * aa
+            b += w * bb / nn
+            c += w * cc * nn
+    return fluid, a, fluid * b, c / fluid
