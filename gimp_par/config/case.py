@@ -24,6 +24,8 @@ from typing import Any
 from gimp_par.config.footprint import footprint
 from gimp_par.config.model import (
     PETSC_PREFIX,
+    POROUS_CLOSURES,
+    POROUS_COEFFICIENTS,
     SIDES,
     Block,
     Case,
@@ -35,6 +37,7 @@ from gimp_par.config.model import (
     ParallelSpec,
     ParticleSpec,
     Physics,
+    PorousZone,
     Port,
     PressureSpec,
     Probe,
@@ -59,6 +62,58 @@ def _int_ratio(a: float, b: float) -> int | None:
     r = a / b
     n = round(r)
     return n if n >= 1 and abs(r - n) <= 1e-9 * r else None
+
+
+def _porous_zones(zones: list[dict[str, Any]], width: float, height: float, tol: float,
+                  obstacles: Sequence[Obstacle], rho: float,
+                  mu: float) -> tuple[PorousZone, ...]:
+    """The [[porous]] zones, checked across keys: inside the tank `width` x `height` (m,
+    to `tol`), no overlap with each other or an obstacle, the coefficient keys of their
+    closure and the fluid's viscosity mu (Pa s, density rho kg/m^3) that every closure's
+    linear term needs; then their resistance coefficients (model.POROUS_CLOSURES)."""
+    out: list[PorousZone] = []
+    nu = mu / rho
+    for i, z in enumerate(zones):
+        where = f"porous[{i}]"
+        (x0, x1), (y0, y1) = z["x"], z["y"]
+        for axis, lo, hi, size, name in (("x", x0, x1, width, "width"),
+                                         ("y", y0, y1, height, "height")):
+            if lo < -tol or hi > size + tol:
+                raise CaseError(f"{where}.{axis}", [lo, hi], "must lie inside the tank, "
+                                f"0 <= {axis}0 < {axis}1 <= tank.{name} = {size!r}")
+        others = [(f"porous[{j}]", o.x0, o.x1, o.y0, o.y1) for j, o in enumerate(out)]
+        others += [(f"obstacles[{j}]", o.x0, o.x1, o.y0, o.y1) for j, o in enumerate(obstacles)]
+        for other, ox0, ox1, oy0, oy1 in others:
+            if min(x1, ox1) - max(x0, ox0) > tol and min(y1, oy1) - max(y0, oy0) > tol:
+                raise CaseError(where, {"x": [x0, x1], "y": [y0, y1]}, f"overlaps {other} "
+                                f"(x = [{ox0!r}, {ox1!r}], y = [{oy0!r}, {oy1!r}]) with "
+                                "positive area")
+        closure = POROUS_CLOSURES[str(z["closure"])]
+        given = {k: float(z[k]) for k in POROUS_COEFFICIENTS if z[k] is not None}
+        optional = ", ".join(k for k, _ in closure.optional)
+        takes = ", ".join(closure.required) + (f" and optionally {optional}" if optional
+                                                else "")
+        for k, value in given.items():
+            if k not in closure.keys:
+                raise CaseError(f"{where}.{k}", value, f'not a coefficient of closure '
+                                f'"{closure.name}", which takes {takes}')
+        for k in closure.required:
+            if k not in given:
+                raise CaseError(f"{where}.{k}", MISSING, f'closure "{closure.name}" needs '
+                                + ", ".join(closure.required)
+                                + (f" (optionally {optional})" if optional else ""))
+        if mu == 0.0:
+            raise CaseError(f"{where}.closure", closure.name, "the closure needs the "
+                            "fluid's viscosity (nu = fluid.viscosity / fluid.density in its "
+                            "linear term), but fluid.viscosity = 0 (not modelled): give it, "
+                            "e.g. fluid.viscosity = 1.0e-3 (water, Pa s), which also models "
+                            "the viscous term")
+        n = float(z["porosity"])
+        linear, quadratic, added_mass = closure.coefficients(n, nu, dict(closure.optional)
+                                                             | given)
+        out.append(PorousZone(x0, x1, y0, y1, n, closure.name, linear, quadratic, added_mass,
+                              given.get("d50", 0.0)))
+    return tuple(out)
 
 
 def _build(values: dict[str, Any], source: str, text: str,
@@ -164,6 +219,7 @@ def _build(values: dict[str, Any], source: str, text: str,
                                 f"overlaps fluid.blocks[{j}]")
         obstacles.append(ob)
 
+    porous = _porous_zones(v.get("porous", []), width, height, tol, obstacles, rho, mu)
 
     walls_by_side = {side: str(v[f"tank.walls.{side}"]) for side in SIDES}
     side_length = {"left": height, "right": height, "bottom": width, "top": width}
@@ -268,6 +324,7 @@ def _build(values: dict[str, Any], source: str, text: str,
         obstacles=tuple(obstacles),
         pressure=PressureSpec(options, solver),
         ports=tuple(ports),
+        porous=porous,
         parallel=ParallelSpec(str(v["parallel.load_balance"]),
                               float(v["parallel.particle_cost"])),
         source=source,

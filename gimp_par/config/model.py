@@ -7,6 +7,7 @@ Built only by case.py from values the schema has checked.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -154,6 +155,104 @@ class Obstacle:
 
 
 @dataclass(frozen=True, slots=True)
+class PorousZone:
+    """A rectangle [x0, x1] x [y0, y1] (m) of rigid porous material of porosity n.
+
+    The resistance per unit fluid mass is `linear U + quadratic |U| U` (m/s^2), U the
+    Darcy (superficial) velocity n u, u the pore velocity the particles carry; the
+    pore fluid's inertia is (1 + added_mass) Du/Dt (docs/method.md, "Porous media")."""
+
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    porosity: float   # n in (0, 1]
+    closure: str      # the closure's name (as in the case file)
+    linear: float     # a (1/s)
+    quadratic: float  # b (1/m)
+    added_mass: float  # C_m (dimensionless)
+    d50: float = 0.0  # m (0: not given)
+
+
+# (n, nu, the closure's coefficients by key) -> (linear 1/s, quadratic 1/m, added mass)
+Coefficients = Callable[[float, float, dict[str, float]], tuple[float, float, float]]
+
+
+@dataclass(frozen=True, slots=True)
+class Closure:
+    """A porous resistance closure of `[[porous]]`: its name in a case file, its source,
+    the coefficient keys it needs, those it may take with the value used when one is not
+    given, and `coefficients`: porosity n, kinematic viscosity nu (m^2/s) and the keys'
+    values -> `(linear (1/s), quadratic (1/m), added_mass)` of `PorousZone`."""
+
+    name: str
+    source: str
+    required: tuple[str, ...]
+    optional: tuple[tuple[str, float], ...]
+    coefficients: Coefficients
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """Every coefficient key the closure takes, the required ones first."""
+        return self.required + tuple(k for k, _ in self.optional)
+
+
+def _darcy_grains(n: float, nu: float, d50: float) -> float:
+    """`150 (1 - n)^2 / n^3 nu / d50^2` (1/s): Ergun's linear term, `nu / k` for the
+    Blake-Kozeny-Carman permeability `k = d50^2 n^3 / (150 (1 - n)^2)` (0 at n = 1)."""
+    return 150.0 * (1.0 - n) ** 2 / n**3 * nu / d50**2
+
+
+def _jensen(n: float, nu: float, c: dict[str, float]) -> tuple[float, float, float]:
+    d = c["d50"]
+    return (c["alpha"] * (1.0 - n) ** 2 / n**3 * nu / d**2,
+            c["beta"] * (1.0 + 7.5 / c["kc"]) * (1.0 - n) / (n**3 * d),
+            c["gamma_p"] * (1.0 - n) / n)
+
+
+def _ergun(n: float, nu: float, c: dict[str, float]) -> tuple[float, float, float]:
+    d = c["d50"]
+    return _darcy_grains(n, nu, d), 1.75 * (1.0 - n) / (n**3 * d), c["added_mass"]
+
+
+def _olaflow(n: float, nu: float, c: dict[str, float]) -> tuple[float, float, float]:
+    d = c["d50"]
+    return (c["a"] * (1.0 - n) ** 3 / n**3 * nu / d**2,
+            c["b"] * (1.0 - n) / (n**3 * d), c["c"])
+
+
+def _kozeny_carman(n: float, nu: float, c: dict[str, float]) -> tuple[float, float, float]:
+    return _darcy_grains(n, nu, c["d50"]), 0.0, c["added_mass"]
+
+
+def _darcy_forchheimer(n: float, nu: float,
+                       c: dict[str, float]) -> tuple[float, float, float]:
+    return nu / c["permeability"], c["forchheimer"], c["added_mass"]
+
+
+# the closures `[[porous]] closure` may name, in the order the schema lists them; the
+# coefficient keys are those of the [[porous]] table (config/schema.py)
+POROUS_CLOSURES: dict[str, Closure] = {k.name: k for k in (
+    Closure("jensen", "Jensen, Jacobsen & Christensen 2014, Coastal Eng. 84:56-72, as "
+            "coded in porousInterIsoFoam and OpenFOAM's JensenEtAl2014",
+            ("alpha", "beta", "d50"), (("kc", math.inf), ("gamma_p", 0.0)), _jensen),
+    Closure("ergun", "Ergun 1952, Chem. Eng. Prog. 48:89-94",
+            ("d50",), (("added_mass", 0.0),), _ergun),
+    Closure("olaflow", "olaFlow's UEqn.H (Higuera, Lara & Losada 2014, Coastal Eng. "
+            "83:243-258)", ("a", "b", "d50"), (("c", 0.0),), _olaflow),
+    Closure("kozeny-carman", "Darcy's law with the Kozeny-Carman permeability (Carman "
+            "1937, with Ergun's constant 150)", ("d50",), (("added_mass", 0.0),),
+            _kozeny_carman),
+    Closure("darcy-forchheimer", "Darcy 1856, Forchheimer 1901: explicit coefficients",
+            ("permeability",), (("forchheimer", 0.0), ("added_mass", 0.0)),
+            _darcy_forchheimer),
+)}
+# every coefficient key of any closure (the [[porous]] keys besides x, y, porosity, closure)
+POROUS_COEFFICIENTS = tuple(dict.fromkeys(
+    k for c in POROUS_CLOSURES.values() for k in c.keys))
+
+
+@dataclass(frozen=True, slots=True)
 class Fluid:
     """Fluid properties: density (kg/m^3), dynamic viscosity (Pa s), initial blocks."""
 
@@ -270,6 +369,7 @@ class Case:
     preset_values: tuple[tuple[str, Any], ...] = ()  # (dotted key, value) the preset set
     parallel: ParallelSpec = ParallelSpec()
     ports: tuple[Port, ...] = ()  # inflow and outflow segments, inflows first
+    porous: tuple[PorousZone, ...] = ()  # porous zones, in file order
 
     @property
     def nx_cells(self) -> int:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gimp_par.config.model import SIDES, WALL_TYPES
+from gimp_par.config.model import POROUS_CLOSURES, SIDES, WALL_TYPES
 from gimp_par.config.presets import PRESETS
 from gimp_par.config.pressure_solvers import AUTO, CHOICES, DIRECT, GAMG
 from gimp_par.errors import CaseError
@@ -297,6 +297,34 @@ _SEGMENT_RANGE = Key("range", PAIR, REQUIRED, "`[lo, hi]` along the side: y on t
                      "right sides, x on the bottom and top.", "m", INCREASING,
                      note="inside the side, multiples of grid.cell_size")
 
+
+def _closure_note(key: str) -> str:
+    """Which closures of [[porous]] need or take the coefficient `key` (the doc's
+    "allowed" text; case.py refuses it under any other closure)."""
+    need = [f'"{c.name}"' for c in POROUS_CLOSURES.values() if key in c.required]
+    take: dict[float, list[str]] = {}  # the closures that take it, by the value not given
+    for c in POROUS_CLOSURES.values():
+        for k, d in c.optional:
+            if k == key:
+                take.setdefault(d, []).append(f'"{c.name}"')
+    parts = [f"required by closure{'s' if len(need) > 1 else ''} {', '.join(need)}"] \
+        if need else []
+    parts += [f"optional with {', '.join(names)} (not given: {num(d)})"
+              for d, names in take.items()]
+    return "; ".join(parts + ["refused by the other closures"])
+
+
+def _coefficient(name: str, unit: str, check: Check, doc: str) -> Key:
+    """A closure coefficient of [[porous]]: no schema default (case.py applies the
+    closure's own, POROUS_CLOSURES, and refuses it under a closure that does not take it)."""
+    return Key(name, FLOAT, None, doc, unit, check, note=_closure_note(name))
+
+
+_JENSEN = "Jensen, Jacobsen & Christensen 2014, Coastal Eng. 84:56-72"
+_OLAFLOW = ("olaFlow's UEqn.H, the solver of Higuera, Lara & Losada 2014, Coastal Eng. "
+            "83:243-258")
+
+
 SCHEMA: tuple[Table, ...] = (
     Table("", "Keys outside any table.", (
         Key("name", STR, Derived("the file stem", _default_name),
@@ -380,6 +408,67 @@ SCHEMA: tuple[Table, ...] = (
             note="inside [0, tank.width], multiples of grid.cell_size"),
         Key("y", PAIR, REQUIRED, "`[y0, y1]`: the obstacle's y range.", "m", INCREASING,
             note="inside [0, tank.height], multiples of grid.cell_size"),
+    ), array=True),
+    Table("porous", "Zones of rigid porous material (a rubble mound, a gravel bed); default "
+          "none. In a zone of porosity `n` the fluid's resistance per unit mass is `linear U "
+          "+ quadratic |U| U` (m/s^2), `U = n u` the Darcy (superficial) velocity and `u` "
+          "the pore velocity the particles carry, and the pore fluid's inertia is `(1 + "
+          "added_mass) Du/Dt` (docs/method.md, \"Porous media\"). `closure` sets `linear` "
+          "(1/s), `quadratic` (1/m) and `added_mass` from the keys it takes, with `nu = "
+          "fluid.viscosity / fluid.density`. \"jensen\" (" + _JENSEN + ", as coded in "
+          "porousInterIsoFoam and OpenFOAM's JensenEtAl2014): `linear = alpha (1-n)^2/n^3 "
+          "nu/d50^2`, `quadratic = beta (1 + 7.5/kc) (1-n)/(n^3 d50)`, `added_mass = "
+          "gamma_p (1-n)/n`. \"ergun\" (Ergun 1952, Chem. Eng. Prog. 48:89-94): `linear = "
+          "150 (1-n)^2/n^3 nu/d50^2`, `quadratic = 1.75 (1-n)/(n^3 d50)`. \"olaflow\" ("
+          + _OLAFLOW + "): `linear = a (1-n)^3/n^3 nu/d50^2`, `quadratic = b (1-n)/(n^3 "
+          "d50)`, `added_mass = c`. \"kozeny-carman\" (Darcy's law only, with the "
+          "Kozeny-Carman permeability `k = d50^2 n^3 / (150 (1-n)^2)`): `linear = nu / k` "
+          "(0 at n = 1), `quadratic = 0`. \"darcy-forchheimer\" (explicit): `linear = nu / "
+          "permeability`, `quadratic = forchheimer`. A coefficient key the closure does "
+          "not take is an error, and every closure needs `fluid.viscosity > 0` (its linear "
+          "term). Zones lie inside the tank at any position (their sides need not lie on "
+          "cell faces), must not overlap each other or an obstacle with positive area, and "
+          "may overlap fluid blocks (water inside the material). Messages number zones "
+          "from 0 (`porous[0]`).", (
+        Key("x", PAIR, REQUIRED, "`[x0, x1]`: the zone's x range.", "m", INCREASING,
+            note="inside [0, tank.width], any position"),
+        Key("y", PAIR, REQUIRED, "`[y0, y1]`: the zone's y range.", "m", INCREASING,
+            note="inside [0, tank.height], any position"),
+        Key("porosity", FLOAT, REQUIRED, "Porosity `n`: the share of the zone's volume "
+            "the fluid may fill (1 = no material).", check=interval(0.0, 1.0, lo_open=True)),
+        Key("closure", STR, REQUIRED, "The resistance closure (the table's text gives "
+            "each one's coefficients and source).", check=one_of(*POROUS_CLOSURES)),
+        _coefficient("d50", "m", POSITIVE, "Median grain diameter `d50` of the material, "
+                     "the grain size of the jensen, ergun, olaflow and kozeny-carman "
+                     "formulas."),
+        _coefficient("alpha", "dimensionless", POSITIVE, "The linear (laminar) resistance "
+                     "coefficient `alpha` of " + _JENSEN + " (`alpha` of OpenFOAM's "
+                     "JensenEtAl2014 and porousInterIsoFoam), e.g. 500."),
+        _coefficient("beta", "dimensionless", interval(0.0), "The quadratic (turbulent) "
+                     "resistance coefficient `beta` of " + _JENSEN + " (`beta` of OpenFOAM's "
+                     "JensenEtAl2014 and porousInterIsoFoam), e.g. 2."),
+        _coefficient("kc", "dimensionless", POSITIVE, "The Keulegan-Carpenter number `KC = "
+                     "U_max T / (n d50)` of an oscillatory flow in the quadratic term's "
+                     "factor `1 + 7.5 / KC` (van Gent 1995, as in " + _JENSEN + "); inf = no "
+                     "KC term (steady flow)."),
+        _coefficient("gamma_p", "dimensionless", interval(0.0), "The added-mass "
+                     "coefficient `gamma_p` of " + _JENSEN + ": `added_mass = gamma_p "
+                     "(1-n)/n` (van Gent 1995 gives 0.34)."),
+        _coefficient("a", "dimensionless", interval(0.0), "The linear resistance "
+                     "coefficient `a` of " + _OLAFLOW + ": `linear = a (1-n)^3/n^3 nu/d50^2`."),
+        _coefficient("b", "dimensionless", interval(0.0), "The quadratic resistance "
+                     "coefficient `b` of " + _OLAFLOW + ": `quadratic = b (1-n)/(n^3 d50)`."),
+        _coefficient("c", "dimensionless", interval(0.0), "The added-mass coefficient `c` "
+                     "of " + _OLAFLOW + ": `added_mass = c` (its `(1 + c)/n ddt(rho U)`)."),
+        _coefficient("added_mass", "dimensionless", interval(0.0), "The added-mass "
+                     "coefficient `C_m` of the pore fluid's inertia `(1 + C_m) Du/Dt`, given "
+                     "directly (the closures whose source has none: Ergun 1952, "
+                     "Kozeny-Carman, Darcy-Forchheimer)."),
+        _coefficient("permeability", "m^2", POSITIVE, "The intrinsic permeability `k` of "
+                     "Darcy's law (Darcy 1856): `linear = nu / k`."),
+        _coefficient("forchheimer", "1/m", interval(0.0), "Forchheimer's quadratic "
+                     "coefficient (Forchheimer 1901), given directly: `quadratic = "
+                     "forchheimer`."),
     ), array=True),
     Table("inflows", "Inflow segments of the tank's sides; default none. Fluid enters "
           "through the segment at the given speed, normal to the side: the segment's faces "

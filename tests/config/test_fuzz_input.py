@@ -31,6 +31,18 @@ pytestmark = pytest.mark.serial_only
 ROOT = Path(__file__).resolve().parents[2]
 BASE_TEXT = (ROOT / "cases" / "dam_break_cfl.toml").read_text()
 BASE = tomllib.loads(BASE_TEXT)
+# the base with water's viscosity and a porous zone, for the [[porous]] keys
+POROUS_TEXT = BASE_TEXT.replace("viscosity = 0.0 ", "viscosity = 1.0e-3") + """
+[[porous]]
+x = [0.3, 0.584]
+y = [0.0, 0.1]
+porosity = 0.49
+closure = "jensen"
+d50 = 0.0159
+alpha = 500
+beta = 2
+"""
+assert POROUS_TEXT.count("viscosity = 1.0e-3") == 1
 
 # every dotted key path of the base case (tables and leaves)
 def _paths(d: dict, prefix: str = "") -> list[str]:
@@ -120,10 +132,12 @@ def test_apply_overrides_rejects_malformed_keys() -> None:
 # ---------------------------------------------------------------- each message class
 def _leaf_keys() -> list[tuple[str, Kind]]:
     """(dotted key, kind) of every plain key of the schema the base case can hold: the
-    tables and the first fluid block (not the named entries)."""
+    tables, the first fluid block and the first porous zone of POROUS_TEXT (not the
+    named entries)."""
     out = []
     for table in SCHEMA:
-        if table.entry is not None or (table.array and table.path != "fluid.blocks"):
+        if table.entry is not None or (table.array
+                                       and table.path not in ("fluid.blocks", "porous")):
             continue
         prefix = f"{table.path}[0]" if table.array else table.path
         out += [(f"{prefix}.{k.name}" if prefix else k.name, k.kind) for k in table.keys]
@@ -162,7 +176,7 @@ def test_a_bad_value_names_the_key_the_value_and_what_is_wrong(key, label, text,
     """Each key, given a value of each wrong class (not finite, a string, a bool, an
     array of the wrong length, a float for an int...), is refused in one line that names
     the key, the value, the type it expects and the reason."""
-    e = _outcome(BASE_TEXT, [f"{key}={text}"])
+    e = _outcome(POROUS_TEXT if key.startswith("porous[") else BASE_TEXT, [f"{key}={text}"])
     assert isinstance(e, CaseError), f"{key}={text} was accepted"
     _check_error(e)
     assert str(e).startswith(f"{key} = "), str(e)
