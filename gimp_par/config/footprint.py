@@ -2,12 +2,12 @@
 allocated (bytes), so that a case too big for the machine is refused in one line.
 
 Per rank: the grid's cells (its share of the tank and the ghost layers around it) at
-BYTES_PER_CELL, the particles (an equal share) at BYTES_PER_PARTICLE, and with the direct
-solver on the whole tank its replicated factor (`direct_solve_bytes`). The per-cell and
-per-particle figures are the measured peak memory of the dam break under CG + GAMG
-(docs/performance.md, "Memory per particle": 0.88 KiB per local cell, 228 bytes per
-particle); they include the scratch arrays of a step but not the process's imports.
-Pure Python, no MPI.
+BYTES_PER_CELL (BYTES_PER_POROUS_CELL more with porous zones), the particles (an equal
+share) at BYTES_PER_PARTICLE, and with the direct solver on the whole tank its replicated
+factor (`direct_solve_bytes`). The per-cell and per-particle figures are the measured
+peak memory of the dam break under CG + GAMG (docs/performance.md, "Memory per
+particle": 0.88 KiB per local cell, 228 bytes per particle); they include the scratch
+arrays of a step but not the process's imports. Pure Python, no MPI.
 """
 
 from __future__ import annotations
@@ -21,6 +21,9 @@ from gimp_par.config.pressure_solvers import AUTO, solver_kind
 MIB = 1024 * 1024
 BYTES_PER_CELL = 900
 BYTES_PER_PARTICLE = 228
+# a case with porous zones holds 9 more float64 grid fields per node (the porosity and the
+# resistance coefficients over the grid; not measured: counted)
+BYTES_PER_POROUS_CELL = 9 * 8
 # The direct solve holds on every rank (its block is replicated) 12 bytes per nonzero of
 # the Cholesky factor (value and 32-bit column index) and about 200 bytes per unknown (the
 # replicated pattern and values, the gathered right-hand sides, the orderings). Before the
@@ -92,7 +95,8 @@ def footprint(case: Case, ranks: int) -> Footprint:
     if (case.pressure.solver != AUTO and solver_kind(case.pressure.solver).replicated
             and case.method.pressure_band == 0):
         solver = direct_solve_bytes(nx * ny)
-    return Footprint(ranks, cells, particles, BYTES_PER_CELL * cells,
+    per_cell = BYTES_PER_CELL + (BYTES_PER_POROUS_CELL if case.porous else 0)
+    return Footprint(ranks, cells, particles, per_cell * cells,
                      BYTES_PER_PARTICLE * particles, solver)
 
 

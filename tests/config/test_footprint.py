@@ -10,6 +10,7 @@ from gimp_par.config.case import load_case
 from gimp_par.config.footprint import (
     BYTES_PER_CELL,
     BYTES_PER_PARTICLE,
+    BYTES_PER_POROUS_CELL,
     MIB,
     direct_solve_bytes,
     footprint,
@@ -56,3 +57,20 @@ def test_the_case_command_prints_the_estimate(capsys: pytest.CaptureFixture) -> 
     assert case_module.main([str(CASE), "--ranks", "2"]) == 0
     out = capsys.readouterr().out
     assert "memory about" in out and "per rank on 2 rank(s)" in out
+
+
+def test_porous_zones_add_nine_float64_grid_fields_per_cell() -> None:
+    """A case with porous zones holds 72 bytes more per cell of the same box (the porous
+    grid fields), on any number of ranks; without zones, nothing more."""
+    plain = load_case(CASE, ["grid.cell_size=0.0073", "particles.spacing=0.00365"])
+    zoned = load_case(CASE, ["grid.cell_size=0.0073", "particles.spacing=0.00365",
+                             "fluid.viscosity=1e-3",
+                             'porous=[{x = [0.3, 0.584], y = [0, 0.1], porosity = 0.49, '
+                             'closure = "ergun", d50 = 0.0159}]'])
+    assert BYTES_PER_POROUS_CELL == 9 * 8 and plain.porous == () and len(zoned.porous) == 1
+    for ranks in (1, 2, 4):
+        a, b = footprint(plain, ranks), footprint(zoned, ranks)
+        assert a.cells_per_rank == b.cells_per_rank
+        assert a.grid_bytes == BYTES_PER_CELL * a.cells_per_rank
+        assert b.grid_bytes == (BYTES_PER_CELL + 72) * b.cells_per_rank
+        assert b.total_bytes - a.total_bytes == 72 * a.cells_per_rank
