@@ -109,8 +109,15 @@ def _porous_zones(zones: list[dict[str, Any]], width: float, height: float, tol:
                             "e.g. fluid.viscosity = 1.0e-3 (water, Pa s), which also models "
                             "the viscous term")
         n = float(z["porosity"])
-        linear, quadratic, added_mass = closure.coefficients(n, nu, dict(closure.optional)
-                                                             | given)
+        try:
+            coefficients = closure.coefficients(n, nu, dict(closure.optional) | given)
+        except (OverflowError, ZeroDivisionError):
+            coefficients = (math.inf,) * 3
+        if not all(math.isfinite(c) for c in coefficients):
+            raise CaseError(where, {"porosity": n, **given}, f'the resistance coefficients '
+                            f'of closure "{closure.name}" overflow (linear, quadratic, '
+                            "added_mass must be finite floats): check these values")
+        linear, quadratic, added_mass = coefficients
         out.append(PorousZone(x0, x1, y0, y1, n, closure.name, linear, quadratic, added_mass,
                               given.get("d50", 0.0)))
     return tuple(out)

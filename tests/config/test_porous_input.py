@@ -238,6 +238,12 @@ BAD = [
     ((JENSEN, ("porous[0].x=[0.1, 0.2, 0.3]",)), "porous[0].x", "not 2 numbers"),
     ((JENSEN, ("porous[0].grain=1",)), "porous[0].grain",
      "unknown key; allowed in [[porous]]: x, y"),
+    ((JENSEN, ("porous[0].porosity=2.2e-313",)), "porous[0]",  # n^3 underflows to 0
+     'the resistance coefficients of closure "jensen" overflow'),
+    ((JENSEN, ("porous[0].d50=1.4e154",)), "porous[0]",  # d50^2 overflows
+     'the resistance coefficients of closure "jensen" overflow'),
+    ((VALID["darcy-forchheimer"], ("porous[0].permeability=1e-320",)), "porous[0]",
+     'the resistance coefficients of closure "darcy-forchheimer" overflow'),
 ]
 BAD += [((VALID[name], ("fluid.viscosity=0",)), "porous[0].closure",
          "the closure needs the fluid's viscosity")
