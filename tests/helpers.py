@@ -43,6 +43,43 @@ cfl = 0.5
 timeseries_interval = 0.01
 """
 
+# a dam break into a porous zone (Jensen et al.'s crushed rock) that every even split
+# cuts: at x = 0.2 (2 x 1, 2 x 2), x = 0.13 and 0.27 (3 x 1), y = 0.1 (2 x 2)
+# (tests/run/test_ranks.py, tests/run/test_restart.py)
+POROUS_DAM = """
+name = "porous_dam"
+[tank]
+width = 0.4
+height = 0.2
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.01
+[fluid]
+viscosity = 1.0e-3
+[[fluid.blocks]]
+x = [0.0, 0.1]
+y = [0.0, 0.15]
+[[fluid.blocks]]
+x = [0.1, 0.4]
+y = [0.0, 0.02]
+[[porous]]
+x = [0.125, 0.335]
+y = [0.0, 0.2]
+porosity = 0.49
+closure = "jensen"
+d50 = 0.0159
+alpha = 500.0
+beta = 2.0
+kc = 128.0
+gamma_p = 0.34
+[time]
+end = 1.0
+cfl = 0.5
+[probes]
+in_zone = [0.2, 0.05]
+"""
+
 
 class Rows:
     """A stand-in for RunOutput that keeps the time-series rows in memory."""

@@ -227,6 +227,11 @@ def _build(values: dict[str, Any], source: str, text: str,
         obstacles.append(ob)
 
     porous = _porous_zones(v.get("porous", []), width, height, tol, obstacles, rho, mu)
+    base = v["method.sph_velocity_base"]
+    if porous and base != "grid":
+        # v_SPH = v + dt (g - grad p / rho) would carry the particle past the drag
+        raise CaseError("method.sph_velocity_base", base, 'porous zones need "grid" (the '
+                        "SPH velocity then starts from the grid's, which holds the drag)")
 
     walls_by_side = {side: str(v[f"tank.walls.{side}"]) for side in SIDES}
     side_length = {"left": height, "right": height, "bottom": width, "top": width}

@@ -236,6 +236,8 @@ def snapshot_fields(sim: Simulation) -> tuple[dict[str, np.ndarray], dict[str, t
         "u": (np.ascontiguousarray(u_c), origin),
         "v": (np.ascontiguousarray(v_c), origin),
     }
+    if sim.porous is not None:  # the cells' porosity (1 outside the zones)
+        grid["porosity"] = (np.ascontiguousarray(sim.porous.nodes[cs + (P_NC,)]), origin)
     on = g.owned_nodes
     nyf = slice(on.j0 - gj0, min(on.j1, g.nyc) - gj0)
     nxf = slice(on.i0 - gi0, on.i1 - gi0)

@@ -278,6 +278,11 @@ class Simulation:
         (on if b.n_outflows else off).append(
             f"outflow ({b.n_outflows} segment{'s' * (b.n_outflows != 1)})"
             if b.n_outflows else "outflow")
+        zones = c.porous
+        closures = ", ".join(sorted({z.closure for z in zones}))
+        (on if zones else off).append(
+            f"porous media ({len(zones)} zone{'s' * (len(zones) != 1)}: {closures})"
+            if zones else "porous media")
         return on, off
 
     def setup_warnings(self) -> list[str]:

@@ -416,9 +416,44 @@ def lobovsky(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
     return result
 
 
+POROUS_COLUMN_TOLERANCE = 0.01  # issue 22: the spin-up and the steady speed within 1%
+
+
+def porous_column(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Water falling from rest through the porous column of cases/porous_column.toml:
+    pressure 0 at both ends, so `(1 + C) du/dt = g - A u - B u^2` for the pore speed u
+    (A = n a, B = n^2 b of the zone; docs/method.md, "Porous media"). The measured u is
+    the mean speed from the kinetic energy, `sqrt(2 KE / M)`; its steady value against
+    the root of `A u + B u^2 = g`, and with B = 0 the whole curve against
+    `u_inf (1 - exp(-t / t_d))`, `t_d = (1 + C) / A`."""
+    if len(case.porous) != 1:
+        raise CaseError("porous", len(case.porous), "a porous column check needs exactly "
+                        "one porous zone")
+    z = case.porous[0]
+    g = math.hypot(*case.physics.gravity)
+    a, b = z.porosity * z.linear, z.porosity ** 2 * z.quadratic
+    if a <= 0.0:
+        raise CaseError("porous[0].closure", z.closure, "a porous column check needs a "
+                        "linear (Darcy) resistance")
+    u_inf = g / a if b == 0.0 else (-a + math.sqrt(a * a + 4.0 * b * g)) / (2.0 * b)
+    t_d = (1.0 + z.added_mass) / a
+    t = ts["time"][1:]
+    u = np.sqrt(2.0 * ts["kinetic_energy"][1:] / ts["mass"][1:])
+    figures = {"steady_speed_error": (abs(float(u[-1]) - u_inf) / u_inf,
+                                      POROUS_COLUMN_TOLERANCE)}
+    result: dict[str, Any] = {"u_inf_m_s": u_inf, "t_d_s": t_d, "u_end_m_s": float(u[-1]),
+                              "end_over_t_d": float(t[-1]) / t_d}
+    if b == 0.0:
+        exact = u_inf * (1.0 - np.exp(-t / t_d))
+        figures["spin_up_error"] = (float(np.max(np.abs(u - exact))) / u_inf,
+                                    POROUS_COLUMN_TOLERANCE)
+    result["figures"] = figures
+    return result
+
+
 CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
           "filling_tank": filling_tank, "ritter_outflow": ritter_outflow,
-          "taylor_green": taylor_green, "lobovsky": lobovsky}
+          "taylor_green": taylor_green, "lobovsky": lobovsky, "porous_column": porous_column}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -339,3 +339,12 @@ def test_mutated_zones_give_a_case_or_a_one_line_error(mutations) -> None:
                    and z.linear >= 0 and z.quadratic >= 0 and z.added_mass >= 0
                    for z in case.porous)
 
+
+
+def test_porous_zones_need_the_grid_based_sph_velocity() -> None:
+    """Under sph_velocity_base = "particle" the SPH velocity v + dt (g - grad p / rho)
+    would carry the particle past the implicit drag: refused with porous zones only."""
+    e = error(JENSEN, ("method.sph_velocity_base=particle",))
+    check_one_line(e)
+    assert e.key == "method.sph_velocity_base" and "porous" in str(e)
+    assert parse_case(BASE, "p.toml", ("method.sph_velocity_base=particle",)).porous == ()

@@ -8,7 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import ROOT, THROUGH, advance, assert_same_particles, bit_reproducible
+from helpers import (
+    POROUS_DAM,
+    ROOT,
+    THROUGH,
+    advance,
+    assert_same_particles,
+    bit_reproducible,
+)
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case, parse_case
@@ -49,6 +56,9 @@ cfl = 0.5
 on_obstacle = [0.2, 0.25]    # its top face, at the corner
 beside = [0.1, 0.2]
 """, []),
+    # a dam break into a porous zone (Jensen et al.'s crushed rock) that every even split
+    # cuts: at x = 0.2 (2 x 1, 2 x 2), x = 0.13 and 0.27 (3 x 1), y = 0.1 (2 x 2)
+    "porous_dam": (POROUS_DAM, []),
 }
 # the time series compared across rank counts: the dam break's with probes in the water
 # and on the left wall, the still tank's on the bottom at a rank border

@@ -20,7 +20,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from helpers import THROUGH
+from helpers import POROUS_DAM, THROUGH
 
 from gimp_par.run.output import read_snapshot
 
@@ -264,6 +264,18 @@ def test_restart_with_a_pressure_band_is_bit_identical(tmp_path: Path, scene: st
         args = [*_through_args(tmp_path), *band]
     else:
         args = [*CASE, "--set", "time.end=0.25", *band]
+    a, b = _restart_from_first_checkpoint(tmp_path, args)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_restart_with_porous_zones_is_bit_identical(tmp_path: Path) -> None:
+    """The porous fields follow from the case and the grid, the particles' pore-water
+    mass from the checkpoint: a restart of the porous dam break continues bit for bit."""
+    case = tmp_path / "porous_dam.toml"
+    case.write_text(POROUS_DAM)
+    args = [str(case), "--quiet", "--set", "time.end=0.3", "--set", "output.interval=0.1",
+            "--set", "output.checkpoint_interval=0.1"]
     a, b = _restart_from_first_checkpoint(tmp_path, args)
     for k in a:
         assert np.array_equal(a[k], b[k]), k

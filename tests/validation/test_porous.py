@@ -1,0 +1,108 @@
+"""The rigid porous medium (issue 22; docs/method.md, "Porous media").
+
+- Drag spin-up: water falling from rest through a porous column (cases/porous_column.toml)
+  follows u(t) = u_inf (1 - exp(-t / t_d)) within 1% at dt = t_d / 50, with an error of
+  first order in dt; with the Forchheimer term it reaches the root of A u + B u^2 = g.
+- Still water with porous zones whose edges cut the particle lattice and the free
+  surface stays at rest: the SPH impulse's drag factor and the lattice-resolved face
+  porosity are what keep it there.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from helpers import ROOT, Rows
+from mpi4py import MPI
+
+from gimp_par.config.case import load_case, parse_case
+from gimp_par.run.simulation import Simulation
+from gimp_par.tools import checks
+
+G = 9.8
+COLUMN = "cases/porous_column.toml"
+N, K, NU = 0.4, 5.0e-9, 1.0e-6  # the column's porosity, permeability (m^2), nu (m^2/s)
+A = N * NU / K  # 1/s: the pore velocity's linear resistance
+T_D = 1.0 / A   # s (no added mass)
+
+
+def _column(comm: MPI.Comm, overrides: list[str]) -> dict:
+    """The column's check (gimp_par.checks porous_column) on an in-memory run."""
+    case = load_case(ROOT / COLUMN, overrides)
+    out = Rows()
+    Simulation(case, comm, out).run(progress=False)
+    ts = {k: np.array([r[k] for r in out.rows], float) for k in out.rows[0]}
+    return checks.porous_column(case, ts)
+
+
+def test_darcy_spin_up_within_one_percent_first_order_in_dt(comm: MPI.Comm) -> None:
+    fine, coarse = (_column(comm, [f"time.dt={dt}", "time.end=0.05"])
+                    for dt in (2.5e-4, 5e-4))
+    # the check's own exact curve, written out here once: u_inf = g / A, t_d = 1 / A
+    assert fine["u_inf_m_s"] == pytest.approx(G / A) and fine["t_d_s"] == pytest.approx(T_D)
+    errors = [r["figures"]["spin_up_error"][0] for r in (fine, coarse)]
+    assert errors[0] < 0.01, errors
+    assert 1.6 < errors[1] / errors[0] < 2.4, errors  # first order in dt
+
+
+def test_forchheimer_steady_speed(comm: MPI.Comm) -> None:
+    b = 2000.0  # 1/m
+    bq = N * N * b
+    u_inf = (-A + math.sqrt(A * A + 4.0 * bq * G)) / (2.0 * bq)
+    r = _column(comm, [f"porous[0].forchheimer={b}", "time.dt=5e-4"])
+    assert r["u_inf_m_s"] == pytest.approx(u_inf)
+    assert r["figures"]["steady_speed_error"][0] < 0.01, r
+
+
+STILL = """
+name = "porous_still"
+[tank]
+width = 0.2
+height = 0.3
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.005
+[particles]
+spacing = 0.005
+[fluid]
+viscosity = 1.0e-3
+[[fluid.blocks]]
+x = [0.0, 0.2]
+y = [0.0, 0.2]
+[[porous]]
+x = [0.063, 0.137]
+y = [0.0, {top}]
+porosity = 0.4
+closure = "darcy-forchheimer"
+permeability = 1.0e-8
+forchheimer = 1000.0
+added_mass = 0.34
+[time]
+cfl = 0.5
+end = 0.6
+[output]
+timeseries_interval = 0.05
+"""
+
+
+@pytest.mark.parametrize("top", [0.3, 0.123], ids=["through_surface", "submerged"])
+def test_still_water_across_zone_edges(comm: MPI.Comm, top: float) -> None:
+    case = parse_case(STILL.format(top=top))
+    out = Rows()
+    sim = Simulation(case, comm, out)
+    assert "porous media (1 zone: darcy-forchheimer)" in sim.modelled_terms()[0]
+    sim.run(progress=False)
+    late = [r["max_speed"] for r in out.rows if r["time"] > 0.2]
+    # 1e-3 m/s: 0.07% of sqrt(g H), the bound of the clear tank's stillness tests
+    assert max(late) < 1e-3, max(late)
+    assert abs(out.rows[-1]["interior_density"] - 1.0) < 0.01
+
+
+def test_nothing_porous_without_zones(comm: MPI.Comm) -> None:
+    sim = Simulation(load_case(ROOT / "cases/hydrostatic.toml"), comm)
+    assert sim.porous is None and sim.solver.porous is None and sim.stepper.porous is None
+    assert "porous media" in sim.modelled_terms()[1]
+    sim.destroy()
