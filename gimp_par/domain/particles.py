@@ -18,7 +18,7 @@ from mpi4py import MPI
 from gimp_par.config.model import Block
 from gimp_par.domain.grid import Grid
 from gimp_par.kernels.motion import compact, pack_near_box, particle_owners
-from gimp_par.kernels.porous import particle_resistance
+from gimp_par.kernels.porous import particle_porosity
 
 FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol")
 INT_FIELDS = ("gid", "mat")
@@ -169,8 +169,7 @@ def seed_blocks(grid: Grid, blocks: Sequence[Block], spacing: float, density: fl
                 floats[:, 3] += tv
             share = np.ones(cnt)
             if zones is not None and zones.shape[0]:
-                particle_resistance(floats[:, 0], floats[:, 1], cnt, 0.5 * s, zones, share,
-                                    np.empty(0), np.empty(0), np.empty(0))
+                particle_porosity(floats[:, 0], floats[:, 1], cnt, 0.5 * s, zones, share)
             floats[:, 5] = density * s * s * share
             floats[:, 6] = s * s * share
             ints = np.zeros((cnt, 2), np.int64)

@@ -27,7 +27,7 @@ def zone_array(zones: Sequence[object]) -> np.ndarray:
 
 def _cover(zones: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray,
            y1: np.ndarray, spacing: float) -> np.ndarray:
-    """kernels.porous.lattice_cover over arrays of boxes (broadcast): (..., 4)."""
+    """kernels.porous.lattice_cover over arrays of boxes (broadcast): (..., 4): n, A, B, C."""
     x0, x1, y0, y1 = np.broadcast_arrays(x0, x1, y0, y1)
     out = np.zeros((*x0.shape, 4))
     flat = out.reshape(-1, 4)
@@ -82,7 +82,5 @@ class PorousMedium:
                           ) -> np.ndarray:
         """The porosity of the particles' domains (squares of half-width m about x, y)."""
         out = np.empty(x.size)
-        empty = np.empty(0)
-        kp.particle_resistance(x, y, x.size, half_width, self.zones, out, empty, empty,
-                               empty)
+        kp.particle_porosity(x, y, x.size, half_width, self.zones, out)
         return out

@@ -252,21 +252,19 @@ def max_flux_divergence(
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def box_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
-              ) -> tuple[float, float, float, float]:
-    """Porosity n, linear A (1/s), quadratic B (1/m) and added mass C of the box
-    [x0, x1] x [y0, y1] (m) over the zones (rows of N_ZONE_FIELDS; outside them clear
-    fluid, n = 1): n the area mean, the resistance per unit fluid mass of a Darcy flux
-    uniform over the box `A u + B |u| u` (u = U / n the box's pore velocity):
-    A = sum_z phi_z n_z a_z, B = n sum_z phi_z n_z b_z, C = sum_z phi_z n_z c_z / n, phi_z
-    the share of the box in zone z. A box of no area is clear (1, 0, 0, 0)."""
+def box_moments(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
+                ) -> tuple[float, float, float, float]:
+    """Area means over the box [x0, x1] x [y0, y1] (m) of n, a (1/s), b (1/m) and
+    (1 + C) / n over the zones (rows of N_ZONE_FIELDS; outside them clear fluid: n = 1,
+    a = b = C = 0). Means, so that a box made of smaller boxes averages theirs. A box
+    of no area is clear."""
     area = (x1 - x0) * (y1 - y0)
     if area <= 0.0:
-        return 1.0, 0.0, 0.0, 0.0
-    fluid = 1.0
+        return 1.0, 0.0, 0.0, 1.0
+    n = 1.0
     a = 0.0
     b = 0.0
-    c = 0.0
+    inertia = 1.0
     for z in range(zones.shape[0]):
         wx = min(x1, zones[z, Z_X1]) - max(x0, zones[z, Z_X0])
         wy = min(y1, zones[z, Z_Y1]) - max(y0, zones[z, Z_Y0])
@@ -274,47 +272,52 @@ def box_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
             continue
         phi = wx * wy / area
         nz = zones[z, Z_N]
-        fluid += phi * (nz - 1.0)
-        a += phi * nz * zones[z, Z_A]
-        b += phi * nz * zones[z, Z_B]
-        c += phi * nz * zones[z, Z_C]
-    return fluid, a, fluid * b, c / fluid
+        n += phi * (nz - 1.0)
+        a += phi * zones[z, Z_A]
+        b += phi * zones[z, Z_B]
+        inertia += phi * ((1.0 + zones[z, Z_C]) / nz - 1.0)
+    return n, a, b, inertia
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def face_resistance(n: float, a: float, b: float, inertia: float
+                    ) -> tuple[float, float, float, float]:
+    """A face's porosity n_f, resistance `A u + B |u| u` per unit fluid mass (A 1/s,
+    B 1/m) and added mass C_f from the means of box_moments over its square: A = n a,
+    B = n^2 b, C = n <(1 + C)/n> - 1. A Darcy flux U = n_f u uniform through the square
+    (the flow across a zone's edge) then meets the mean of the pressure gradients of its
+    parts, `rho <a> U + rho <b> |U| U + rho <(1 + C)/n> dU/dt`: a face half in a zone has
+    half its resistance in series, whatever the porosities (docs/method.md, "Porous
+    media"). In a uniform zone A = n a, B = n^2 b, C = C."""
+    return n, n * a, n * n * b, n * inertia - 1.0
 
 
 @nb.njit(cache=True, error_model="numpy")
-def particle_resistance(x: np.ndarray, y: np.ndarray, n: int, half_width: float,
-                        zones: np.ndarray, out_n: np.ndarray, out_a: np.ndarray,
-                        out_b: np.ndarray, out_c: np.ndarray) -> None:
-    """box_cover of each particle's domain (the square of half-width `half_width` m
-    about (x, y)): its porosity and resistance, into out_* (out_a/b/c may be empty
-    arrays: only the porosity is then written)."""
-    full = out_a.size >= n
+def particle_porosity(x: np.ndarray, y: np.ndarray, n: int, half_width: float,
+                      zones: np.ndarray, out: np.ndarray) -> None:
+    """The mean porosity of each particle's domain (the square of half-width
+    `half_width` m about (x, y)) into out."""
     for p in range(n):
-        nn, a, b, c = box_cover(zones, x[p] - half_width, x[p] + half_width,
-                                y[p] - half_width, y[p] + half_width)
-        out_n[p] = nn
-        if full:
-            out_a[p] = a
-            out_b[p] = b
-            out_c[p] = c
+        out[p] = box_moments(zones, x[p] - half_width, x[p] + half_width,
+                             y[p] - half_width, y[p] + half_width)[0]
 
 
 @nb.njit(cache=True, error_model="numpy")
 def lattice_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float,
                   spacing: float) -> tuple[float, float, float, float]:
-    """box_cover of the box [x0, x1] x [y0, y1] (m) as the seeded particles see it:
-    each square `[k s, (k + 1) s] x [m s, (m + 1) s]` of the particle lattice carries
-    its own box_cover (the seeding gives its particle that porosity's mass,
-    domain/particles.seed_blocks), and the box averages them by area. The P2G mass of
-    water at rest on the lattice is then exactly `n rho h^2` on every face, also where a
-    zone's edge cuts the lattice squares (no spurious buoyancy at the edge)."""
+    """face_resistance of the box [x0, x1] x [y0, y1] (m) as the seeded particles see
+    it: each square `[k s, (k + 1) s] x [m s, (m + 1) s]` of the particle lattice
+    carries its own box_moments (the seeding gives its particle that mean porosity's
+    mass, domain/particles.seed_blocks), and the box averages them by area. The P2G mass
+    of water at rest on the lattice is then exactly `n rho h^2` on every face, also where
+    a zone's edge cuts the lattice squares (no spurious buoyancy at the edge)."""
     area = (x1 - x0) * (y1 - y0)
     if area <= 0.0:
-        return 1.0, 0.0, 0.0, 0.0
-    fluid = 0.0
+        return face_resistance(1.0, 0.0, 0.0, 1.0)
+    n = 0.0
     a = 0.0
     b = 0.0
-    c = 0.0
+    inertia = 0.0
     for k in range(int(math.floor(x0 / spacing)), int(math.ceil(x1 / spacing))):
         wx = min(x1, (k + 1) * spacing) - max(x0, k * spacing)
         if wx <= 0.0:
@@ -324,10 +327,10 @@ def lattice_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float,
             if wy <= 0.0:
                 continue
             w = wx * wy / area
-            nn, aa, bb, cc = box_cover(zones, k * spacing, (k + 1) * spacing, m * spacing,
-                                       (m + 1) * spacing)
-            fluid += w * nn
+            nn, aa, bb, ii = box_moments(zones, k * spacing, (k + 1) * spacing,
+                                         m * spacing, (m + 1) * spacing)
+            n += w * nn
             a += w * aa
-            b += w * bb / nn
-            c += w * cc * nn
-    return fluid, a, fluid * b, c / fluid
+            b += w * bb
+            inertia += w * ii
+    return face_resistance(n, a, b, inertia)

@@ -451,9 +451,46 @@ def porous_column(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
     return result
 
 
+FALLING_HEAD_TOLERANCE = 0.03  # issue 22: the falling head's rate within 3%
+
+
+def porous_falling_head(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The falling-head permeameter of cases/porous_falling_head.toml: one porous zone
+    across the column's width from the floor (an outflow) to y = L, clear water above
+    it. The head above the outlet `H = h_w + L`, h_w the water above the sample from
+    the water volume (`M / (rho W) - n L`), falls as `H0 exp(-K t / L)`, K = g / a the
+    hydraulic conductivity (a = the zone's linear resistance): the rate of ln H by least
+    squares over the rows after 10 t_d (the spin-up, t_d = (1 + C) / (n a)) while
+    h_w > 2 cells, against K / L."""
+    if len(case.porous) != 1:
+        raise CaseError("porous", len(case.porous), "a falling-head check needs exactly "
+                        "one porous zone")
+    z = case.porous[0]
+    if z.linear <= 0.0 or z.quadratic != 0.0:
+        raise CaseError("porous[0].closure", z.closure, "a falling-head check needs a "
+                        "Darcy-only zone (linear > 0, quadratic = 0)")
+    g = math.hypot(*case.physics.gravity)
+    width, length, n = case.tank.width, z.y1 - z.y0, z.porosity
+    k_over_l = g / z.linear / length
+    t_d = (1.0 + z.added_mass) / (n * z.linear)
+    t, mass = ts["time"], ts["mass"]
+    above = mass / (case.fluid.density * width) - n * length
+    head = above + length
+    m = (t > 10.0 * t_d) & (above > 2.0 * case.grid.cell_size)
+    if m.sum() < 3:
+        raise CaseError("time.end", case.time.end, "too short: fewer than 3 rows with water "
+                        "above the sample after the spin-up")
+    rate = -float(np.polyfit(t[m], np.log(head[m]), 1)[0])
+    return {"K_over_L_per_s": k_over_l, "rate_per_s": rate, "rows": int(m.sum()),
+            "head_start_m": float(head[m][0]), "head_end_m": float(head[m][-1]),
+            "figures": {"rate_error": (abs(rate - k_over_l) / k_over_l,
+                                       FALLING_HEAD_TOLERANCE)}}
+
+
 CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
           "filling_tank": filling_tank, "ritter_outflow": ritter_outflow,
-          "taylor_green": taylor_green, "lobovsky": lobovsky, "porous_column": porous_column}
+          "taylor_green": taylor_green, "lobovsky": lobovsky, "porous_column": porous_column,
+          "porous_falling_head": porous_falling_head}
 
 
 def main(argv: list[str] | None = None) -> int:

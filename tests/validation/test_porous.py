@@ -106,3 +106,17 @@ def test_nothing_porous_without_zones(comm: MPI.Comm) -> None:
     assert sim.porous is None and sim.solver.porous is None and sim.stepper.porous is None
     assert "porous media" in sim.modelled_terms()[1]
     sim.destroy()
+
+
+def test_falling_head_drains_at_darcys_rate(comm: MPI.Comm) -> None:
+    """cases/porous_falling_head.toml at h = 1 cm: the head falls as exp(-K t / L)
+    within 3% (2.5% here; 5.5% when a face across the sample's top edge averaged the
+    resistance by fluid mass instead of in series: kernels/porous.face_resistance)."""
+    case = load_case(ROOT / "cases/porous_falling_head.toml",
+                     ["grid.cell_size=0.01", "particles.spacing=0.005"])
+    out = Rows()
+    Simulation(case, comm, out).run(progress=False)
+    ts = {k: np.array([r[k] for r in out.rows], float) for k in out.rows[0]}
+    r = checks.porous_falling_head(case, ts)
+    assert r["K_over_L_per_s"] == pytest.approx(G * K / NU / 0.1)
+    assert r["figures"]["rate_error"][0] < 0.03, r
