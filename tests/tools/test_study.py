@@ -282,3 +282,15 @@ def test_smoke_study_runs_tabulates_and_resumes(tmp_path: Path) -> None:
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/run.json")} == mtimes
     with (out / "results.csv").open() as f:
         assert len(list(csv.DictReader(f))) == 2
+
+
+def test_a_study_sweeps_a_porous_zone(tmp_path: Path) -> None:
+    """A porous zone's keys sweep like any other (`porous[0].permeability`): each run is
+    a valid case with its value (end to end: python -m gimp_par.study on this file)."""
+    path = tmp_path / "porous.toml"
+    path.write_text('name = "porous_k"\nbase = "cases/porous_column.toml"\n'
+                    '[[sweep]]\n"porous[0].permeability" = [5e-9, 1e-8]\n')
+    st = load_study(path)
+    ks = [load_case(ROOT / "cases" / "porous_column.toml", list(r.overrides)).porous[0]
+          for r in st.runs]
+    assert [round(1e-6 / z.linear, 20) for z in ks] == [5e-9, 1e-8]  # k = nu / a
