@@ -451,9 +451,21 @@ def porous_column(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
     return result
 
 
+def porous_dam_break(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Lin (1998)'s crushed-rock porous dam break (cases/porous_dam_break.toml): per
+    measured time (0.35-1.95 s), the RMS error (m) of the free surface of the nearest
+    snapshot (within 5 ms) at the measured points, against the goal 0.015 m, and the
+    plot RUN/porous_dam_break.png; gimp_par.tools.porous_dam_break. The run directory is
+    the one the case was read from (load_run reads RUN/case.toml)."""
+    from gimp_par.tools import porous_dam_break as pdb  # reads snapshots, plots
+
+    return pdb.check(case, ts, Path(case.source).parent)
+
+
 CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
           "filling_tank": filling_tank, "ritter_outflow": ritter_outflow,
-          "taylor_green": taylor_green, "lobovsky": lobovsky, "porous_column": porous_column}
+          "taylor_green": taylor_green, "lobovsky": lobovsky, "porous_column": porous_column,
+          "porous_dam_break": porous_dam_break}
 
 
 def main(argv: list[str] | None = None) -> int:
