@@ -168,7 +168,8 @@ def plot(out: Path, runs: list[tuple[str, list[dict[str, Any]]]]) -> None:
         ax.set_xlim(0.0, TANK_WIDTH)
         ax.set_ylabel("eta (m)", fontsize=8)
         ax.tick_params(labelsize=7)
-        ax.text(0.99, 0.93, f"t = {times[k]:.2f} s (snapshot {ref['t_snapshot']:.4f} s)",
+        when = f" (snapshot {ref['t_snapshot']:.4f} s)" if len(runs) == 1 else ""
+        ax.text(0.99, 0.93, f"t = {times[k]:.2f} s{when}",
                 transform=ax.transAxes, ha="right", va="top", fontsize=7)
         ax.legend(fontsize=6, loc="lower left", frameon=False)
         ax.grid(alpha=0.3)
