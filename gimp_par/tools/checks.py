@@ -2,7 +2,7 @@
 
     python -m gimp_par.checks KIND RUN_DIR
     # KIND: standing_wave, free_fall, hydrostatic, filling_tank, ritter_outflow, taylor_green,
-    #       lobovsky
+    #       lobovsky, porous_column, porous_falling_head, porous_dam_break
 
 Each check reads a finished run (case.toml with the run's overrides from run.json, and
 timeseries.csv), prints its figures with the tolerance, writes RUN_DIR/checks.json and
@@ -42,6 +42,10 @@ exits 0 when every figure is within its tolerance, 1 when one is not, 2 on bad i
   the exact solution's loss; without viscosity that whole loss is the scheme's own
   (numerical) dissipation.
 - lobovsky: the wall pressure of Lobovsky et al. (2014), `lobovsky()` below.
+- porous_column, porous_falling_head, porous_dam_break: the porous media of issue 22
+  (docs/validation.md, "Porous media"): the falling column's Darcy spin-up and
+  Forchheimer speed (1%), the falling head's rate (3%), Lin (1998)'s measured surface
+  (0.015 m RMS per time); their functions below.
 """
 
 from __future__ import annotations
