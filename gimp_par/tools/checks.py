@@ -487,10 +487,40 @@ def porous_falling_head(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]
                                        FALLING_HEAD_TOLERANCE)}}
 
 
+def dupuit_dam(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Steady seepage through the rectangular porous dam of cases/dupuit_dam.toml
+    (gimp_par/tools/seepage.py reads the snapshots of the second half of the run): the
+    discharge q, the water of the particles crossing two sections of the dam (x0 + L/4,
+    x0 + 3L/4), against Charnyi's exact `q_D = K (h1^2 - h2^2) / (2 L)` with the
+    reservoir levels h1, h2 measured from the particles, within 3%; reported, not
+    gated: q per section and per half of the window, the weir outflow, the grid's mass
+    and volume fluxes, the pore water's density, the levels from the floor probes
+    (p / (rho g) less the light phase's column), and the free surface's RMS from
+    Dupuit's parabola. Writes RUN_DIR/dupuit_dam.png."""
+    from gimp_par.tools import seepage
+
+    run_dir = Path(case.source).parent
+    f = seepage.dupuit_figures(seepage.read_seepage(case, run_dir))
+    seepage.plot_seepage(case, f, run_dir / "dupuit_dam.png")
+    g, rho, eps = math.hypot(*case.physics.gravity), case.fluid.density, \
+        case.method.air_density_ratio
+    window = ts["time"] > f["window_s"][0]
+    for name in ("upstream_floor", "downstream_floor"):
+        probe = next((p for p in case.probes if p.name == name), None)
+        if probe is not None and f"p_{name}" in ts:
+            p = float(np.mean(ts[f"p_{name}"][window]))
+            f[f"{name}_head_m"] = (p - eps * rho * g * (case.tank.height - probe.y)) \
+                / (rho * g) + probe.y
+    f["plot"] = str(run_dir / "dupuit_dam.png")
+    f["figures"] = {"q_error": (f["q_error"], seepage.DUPUIT_TOLERANCE)}
+    return {k: v for k, v in f.items() if not k.endswith("lines_m2_s")
+            and k not in ("x_m", "top_m", "parabola_m")}
+
+
 CHECKS = {"standing_wave": standing_wave, "free_fall": free_fall, "hydrostatic": hydrostatic,
           "filling_tank": filling_tank, "ritter_outflow": ritter_outflow,
           "taylor_green": taylor_green, "lobovsky": lobovsky, "porous_column": porous_column,
-          "porous_falling_head": porous_falling_head}
+          "porous_falling_head": porous_falling_head, "dupuit_dam": dupuit_dam}
 
 
 def main(argv: list[str] | None = None) -> int:

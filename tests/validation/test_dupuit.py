@@ -1,0 +1,116 @@
+"""Steady seepage through a rectangular porous dam (issue 22, validation 3;
+cases/dupuit_dam.toml, `python -m gimp_par.checks dupuit_dam`, docs/validation_dupuit.md).
+
+The case at h = 1 cm (2 x 2 particles per cell) for 10 s, the check's window its second
+half. The discharge misses the check's 3% of Charnyi's `K (h1^2 - h2^2) / (2 L)` (with
+the measured levels) at every resolution tried: -4.4%, -5.9%, -6.8% at h = 10, 5,
+2.5 mm over 8-16 s; the pore water in the dam is 14% denser than rho, and half the SPH
+share (method.beta = 0.5) brings h = 5 mm to -3.6%. So this copy asserts the stated
+bound Q_BOUND = 6% (a regression beyond the measured error fails), the levels held at
+the crests, and the discharge the same through both sections, in both halves of the
+window and over the weir (mass balance). One rank: a subprocess run of about 35 s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import ROOT
+
+from gimp_par.tools import checks, seepage
+
+pytestmark = pytest.mark.serial_only
+
+COARSE = ["--set", "grid.cell_size=0.01", "--set", "particles.spacing=0.005",
+          "--set", "time.end=14", "--set", "output.interval=0.2"]
+CRESTS = (0.10, 0.05)  # m: the left outflow's and the right outflow's lower ends
+Q_BOUND = 0.06  # the discharge's error here (the check's tolerance, 3%, is not met)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The coarse run's check (checks.json)."""
+    out = tmp_path_factory.mktemp("dupuit") / "run"
+    cmd = [sys.executable, "-m", "gimp_par", "cases/dupuit_dam.toml", "--out", str(out),
+           "--quiet", *COARSE]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    code = checks.main(["dupuit_dam", str(out)])
+    r = json.loads((out / "checks.json").read_text())
+    r["exit_code"] = code
+    r["run_dir"] = str(out)
+    return r
+
+
+def test_discharge_within_the_stated_bound(result: dict) -> None:
+    q, q_d = result["q_m2_s"], result["q_dupuit_m2_s"]
+    assert result["figures"]["q_error"]["tolerance"] == seepage.DUPUIT_TOLERANCE == 0.03
+    assert -Q_BOUND < (q - q_d) / q_d < 0.0, (q, q_d)  # low, as measured
+    assert result["exit_code"] == (0 if abs(q - q_d) / q_d <= 0.03 else 1)
+    assert Path(result["plot"]).is_file()
+
+
+def test_levels_held_at_the_crests(result: dict) -> None:
+    """Each level sits above its crest by the spilling head (less than a cell) and
+    moves by less than a millimetre between the two windows."""
+    for level, windows, crest in ((result["h1_m"], result["h1_windows_m"], CRESTS[0]),
+                                  (result["h2_m"], result["h2_windows_m"], CRESTS[1])):
+        assert crest < level < crest + 0.01, (level, crest)
+        assert abs(windows[1] - windows[0]) < 1e-3, windows
+
+
+def test_mass_balance(result: dict) -> None:
+    """The same discharge through both sections of the dam and in both windows (3%),
+    and over the downstream weir (5%: the weir counts whole particles)."""
+    assert result["section_difference"] < 0.03, result["q_sections_m2_s"]
+    assert result["window_difference"] < 0.03, result["q_windows_m2_s"]
+    assert abs(result["q_weir_m2_s"] / result["q_m2_s"] - 1.0) < 0.05, result["q_weir_m2_s"]
+
+
+def test_particle_volumes_from_ids() -> None:
+    """A seeded particle carries the water of its lattice square (n s^2 in the dam, s^2
+    in a reservoir), an inflow's particle s^2."""
+    from gimp_par.config.case import load_case
+    from gimp_par.domain.particles import seeded_id_count
+
+    case = load_case(ROOT / "cases/dupuit_dam.toml", COARSE[1::2])
+    s, n = case.particles.spacing, case.porous[0].porosity
+    first = [0]
+    for b in case.fluid.blocks[:-1]:
+        k0, k1, m0, m1 = b.lattice_range(s)
+        first.append(first[-1] + (k1 - k0) * (m1 - m0))
+    ids = [first[0], first[1], first[-1], seeded_id_count(case.fluid.blocks, s)]
+    # blocks 0 and 5 are the reservoirs, 1 the dam's first
+    assert seepage.particle_volumes(case, ids) == pytest.approx([s * s, n * s * s, s * s,
+                                                                 s * s])
+
+
+def test_water_top_walks_up_from_the_floor() -> None:
+    """water_top: the top of the particles connected to the floor per column, plus half
+    a spacing; a drop above a gap does not count, an empty or floating column is nan."""
+    import numpy as np
+
+    s, h = 0.005, 0.01
+    x = np.array([0.0025, 0.0025, 0.0075, 0.0025, 0.015, 0.025])
+    y = np.array([0.0025, 0.0075, 0.0125, 0.06, 0.0025, 0.05])
+    top = seepage.water_top(x, y, h, 4, s, 2 * h)
+    assert top[0] == pytest.approx(0.0125 + 0.5 * s)  # 0.06 is spray, above a gap
+    assert top[1] == pytest.approx(0.0025 + 0.5 * s)
+    assert np.isnan(top[2]) and np.isnan(top[3])  # floating drop; empty column
+
+
+def test_the_check_needs_one_darcy_zone_on_the_floor() -> None:
+    from gimp_par.config.case import load_case
+    from gimp_par.errors import CaseError
+
+    with pytest.raises(CaseError, match="exactly one porous zone"):
+        seepage.dam_zone(load_case(ROOT / "cases/hydrostatic.toml"))
+    with pytest.raises(CaseError, match="Darcy-only"):
+        seepage.dam_zone(load_case(ROOT / "cases/dupuit_dam.toml",
+                                   ["porous[0].forchheimer=100"]))
