@@ -6,7 +6,8 @@ cell c, with k_f = rho0 / rho_f on each face f of c that is an unknown,
 
     sum_f k_f (p_c - p_nb(f)) = -(rho0 h / dt) * (u*_E - u*_W + v*_N - v*_S)
 
-(p_nb = 0 and k_f doubled on an open-boundary face: p = 0 on the boundary itself;
+(k_f doubled on an open-boundary face, whose pressure on the boundary itself is the
+light phase's hydrostatic `eps_rho (ref + g.x)`, 0 at the open boundary's highest point;
 boundary faces that prescribe their velocity (walls: 0, inflow segments: the inflow
 speed; kernels/boundary.py) and obstacle faces are not unknowns), and
 afterwards
@@ -291,6 +292,8 @@ def assemble(
     pos = 0
     wrong = 0
     scale = rho0 * h / dt
+    lx = nxc * h
+    ly = nyc * h
     for row in range(cells_i.size):
         i = cells_i[row]
         j = cells_j[row]
@@ -319,11 +322,11 @@ def assemble(
         has_e = i < nxc - 1
         has_n = j < nyc - 1
         shift = 0.0  # Pa
+        xc = (i + 0.5) * h
+        yc = (j + 0.5) * h
         if banded:
             if faces[jl, il, FA_HELD] > 0.5:
                 wrong += 1
-            xc = (i + 0.5) * h
-            yc = (j + 0.5) * h
             if has_w and faces[jl, il - 1, FA_HELD] > 0.5:
                 shift += kw * eps_rho * (ref + gx * (xc - h) + gy * yc)
                 has_w = False
@@ -337,11 +340,15 @@ def assemble(
                 shift += kn * eps_rho * (ref + gx * xc + gy * (yc + h))
                 has_n = False
         diag = 0.0
+        # an open boundary face holds the light phase's hydrostatic pressure on the
+        # boundary (0 at the open boundary's highest point), k doubled: its 2 k p_b moves
+        # to the right-hand side
         # south
         if j > 0:
             diag += ks
-        elif bkind[2, i] == OPEN:  # open boundary face: p = 0 on the boundary, k doubled
+        elif bkind[2, i] == OPEN:
             diag += 2.0 * ks
+            shift += 2.0 * ks * eps_rho * (ref + gx * xc)
         if has_s:
             values[pos] = -ks
             pos += 1
@@ -350,6 +357,7 @@ def assemble(
             diag += kw
         elif bkind[0, j] == OPEN:
             diag += 2.0 * kw
+            shift += 2.0 * kw * eps_rho * (ref + gy * yc)
         if has_w:
             values[pos] = -kw
             pos += 1
@@ -360,6 +368,7 @@ def assemble(
             diag += ke
         elif bkind[1, j] == OPEN:
             diag += 2.0 * ke
+            shift += 2.0 * ke * eps_rho * (ref + gx * lx + gy * yc)
         if has_e:
             values[pos] = -ke
             pos += 1
@@ -368,6 +377,7 @@ def assemble(
             diag += kn
         elif bkind[3, i] == OPEN:
             diag += 2.0 * kn
+            shift += 2.0 * kn * eps_rho * (ref + gx * xc + gy * ly)
         if has_n:
             values[pos] = -kn
             pos += 1
@@ -406,6 +416,10 @@ def project(
     bnd: BoundaryArrays,
     banded: bool,
     state: np.ndarray,
+    eps_rho: float = 0.0,
+    ref: float = 0.0,
+    gx: float = 0.0,
+    gy: float = 0.0,
 ) -> None:
     """v_f = v*_f - dt/rho_f (G p)_f on the owned nodes; fill the owned state array.
 
@@ -413,8 +427,12 @@ def project(
     (pi0, pj0); state: owned (ny, nx, 8) block for nodes `[ni0, ni1) x [nj0, nj1)`.
     banded: a face whose cells in the tank are all held (FA_HELD) gets v = 0 and v_old = 0,
     the light phase at rest (so a face the steps between band builds skip keeps what the
-    build's pass gave it: test_band.py).
+    build's pass gave it: test_band.py). An open boundary face's pressure is the light
+    phase's hydrostatic `eps_rho (ref + gx x + gy y)` there (as `assemble`'s; 0 with the
+    defaults).
     """
+    lx = nxc * h
+    ly = nyc * h
     bkind, bvel, obstacles = bnd.kind, bnd.velocity, bnd.obstacles
     has_obstacles = obstacles.shape[0] > 0
     for j in range(nj0, nj1):
@@ -444,9 +462,11 @@ def project(
                     uold = 0.0  # the light phase at rest, its memory too (no mass here)
                 else:
                     if i == 0:
-                        grad = pres[j - pj0, i - pi0] / (0.5 * h)
+                        pb = eps_rho * (ref + gy * (j + 0.5) * h)
+                        grad = (pres[j - pj0, i - pi0] - pb) / (0.5 * h)
                     elif i == nxc:
-                        grad = -pres[j - pj0, i - 1 - pi0] / (0.5 * h)
+                        pb = eps_rho * (ref + gx * lx + gy * (j + 0.5) * h)
+                        grad = (pb - pres[j - pj0, i - 1 - pi0]) / (0.5 * h)
                     else:
                         grad = (pres[j - pj0, i - pi0] - pres[j - pj0, i - 1 - pi0]) / h
                     unew = faces[jl, il, FA_USTAR] - dt / faces[jl, il, FA_RHO_U] * grad
@@ -479,9 +499,11 @@ def project(
                     vold = 0.0  # the light phase at rest, its memory too (no mass here)
                 else:
                     if j == 0:
-                        grad = pres[j - pj0, i - pi0] / (0.5 * h)
+                        pb = eps_rho * (ref + gx * (i + 0.5) * h)
+                        grad = (pres[j - pj0, i - pi0] - pb) / (0.5 * h)
                     elif j == nyc:
-                        grad = -pres[j - 1 - pj0, i - pi0] / (0.5 * h)
+                        pb = eps_rho * (ref + gx * (i + 0.5) * h + gy * ly)
+                        grad = (pb - pres[j - 1 - pj0, i - pi0]) / (0.5 * h)
                     else:
                         grad = (pres[j - pj0, i - pi0] - pres[j - 1 - pj0, i - pi0]) / h
                     vnew = faces[jl, il, FA_VSTAR] - dt / faces[jl, il, FA_RHO_V] * grad

@@ -444,6 +444,7 @@ class PressureSolver:
             g.boundary,
             self.band is not None,
             state,
+            *self.light,
         )
         if self.porous is not None:
             porous.pore_velocities(state, self.porous.nodes, gi0, gj0, n.i0, n.i1, n.j0,

@@ -177,9 +177,11 @@ class Simulation:
         """The exchanger, pressure solver and stepper of `self.grid` (collective)."""
         self.exchanger = Exchanger(self.grid)
         band = self.case.method.pressure_band
+        # the light phase's hydrostatic pressure (an open tank): the value of the open
+        # boundary faces and of the band's held cells (kernels/poisson.py)
         light = None
-        if band:
-            ref = light_phase_reference(self.grid, self.physics.gravity)
+        ref = light_phase_reference(self.grid, self.physics.gravity)
+        if ref is not None:
             eps_rho = self.physics.air_density_ratio * self.physics.rho0
             light = (eps_rho, ref, *self.physics.gravity)
         case = self.case

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import ROOT, THROUGH, run_case
+from helpers import ROOT, THROUGH, Rows, run_case
 from mpi4py import MPI
 
-from gimp_par.config.case import load_case
+from gimp_par.config.case import load_case, parse_case
+from gimp_par.run.simulation import Simulation
 from gimp_par.tools import checks
 
 
@@ -275,3 +276,42 @@ def test_inflow_and_outflow_on_one_and_two_ranks(comm: MPI.Comm, text: str) -> N
     assert in1 == in2 > 0 and out1 == out2 > 0
     assert np.array_equal(g1, g2)
     assert np.max(np.abs(xy1 - xy2)) <= 1e-7
+
+
+# still water under an outflow segment just above it and below the open top
+AIR_OUTFLOW = """
+name = "air_outflow"
+[tank]
+width = 0.2
+height = 0.3
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.01
+[[fluid.blocks]]
+x = [0.0, 0.2]
+y = [0.0, 0.1]
+[[outflows]]
+side = "right"
+range = [0.12, 0.25]
+[time]
+end = 1.0
+cfl = 0.5
+[output]
+timeseries_interval = 0.1
+"""
+
+
+@pytest.mark.parametrize("band", [4, 0])
+def test_light_phase_at_rest_at_an_outflow_below_the_open_top(comm: MPI.Comm,
+                                                             band: int) -> None:
+    """An open boundary face holds the light phase's hydrostatic pressure (0 only at the
+    open boundary's highest point, kernels/poisson.py). With p = 0 on every open face the
+    light phase fell out through the segment, 1 Pa short of its column's weight: with the
+    band its flow into the held cells grew the divergence to 1e4 1/s in 1 s; without, a
+    current through the tank stirred the water to 1.2-1.4e-3 m/s (now 3e-4)."""
+    case = parse_case(AIR_OUTFLOW, "<air>", [f"method.pressure_band={band}"])
+    out = Rows()
+    Simulation(case, comm, out).run(progress=False)
+    assert max(r["div_max"] for r in out.rows) < 1e-3
+    assert max(r["max_speed"] for r in out.rows) < 1e-3
