@@ -28,13 +28,12 @@ def zone_array(zones: Sequence[object]) -> np.ndarray:
 def _cover(zones: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray,
            y1: np.ndarray, spacing: float) -> np.ndarray:
     """kernels.porous.lattice_cover over arrays of boxes (broadcast): (..., 4): n, A, B, C."""
-    x0, x1, y0, y1 = np.broadcast_arrays(x0, x1, y0, y1)
-    out = np.zeros((*x0.shape, 4))
-    flat = out.reshape(-1, 4)
-    for k, box in enumerate(zip(x0.ravel(), x1.ravel(), y0.ravel(), y1.ravel(),
-                                strict=True)):
-        flat[k] = kp.lattice_cover(zones, *box, spacing)
-    return out
+    boxes = np.broadcast_arrays(x0, x1, y0, y1)
+    shape = boxes[0].shape
+    flat = [np.ascontiguousarray(a, dtype=np.float64).ravel() for a in boxes]
+    out = np.zeros((flat[0].size, 4))
+    kp.lattice_cover_boxes(zones, *flat, spacing, out)
+    return out.reshape(*shape, 4)
 
 
 class PorousMedium:

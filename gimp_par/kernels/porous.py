@@ -7,8 +7,9 @@ U = n u the Darcy (superficial) velocity and p the intrinsic pressure,
 
 On the MAC grid each face carries its porosity n_f and the resistance of its control
 volume as `A_f u + B_f |u| u` per unit fluid mass (A_f = a n, B_f = b n^2 in a uniform
-zone) and its added mass C_f (gimp_par/domain/porous.py averages them over the face's
-square). The drag and the added mass are implicit with the speed of v^n:
+zone) and its added mass C_f, averaged over the face's square in series
+(`face_resistance`, `lattice_cover`; gimp_par/domain/porous.py). The drag and the
+added mass are implicit with the speed of v^n:
 
     D_f v^{n+1} = (1 + C_f) v^n + dt (g + nu lap v^n) - dt grad p / rho_f,
     D_f = 1 + C_f + dt (A_f + B_f |v^n|)
@@ -18,9 +19,9 @@ In the Darcy velocity w = n v the constraint is div w = 0 and the step is the
 unchanged projection `w = w** - dt / rho_eff grad p` with w** = n v**, v** the
 predictor above and rho_eff = rho_f D_f / n_f: `porous_faces` rewrites the faces of
 `kernels/poisson.face_velocities` into that form, the solve and `poisson.project` run as
-without porosity, and `pore_velocities` divides the projected w by n_f. The matrix
-coefficients `rho0 n_f / (rho_f D_f)` stay positive: the system stays symmetric
-positive definite.
+without porosity, `pore_velocities` divides the projected w by n_f and
+`pore_predictor` brings v** back for G2P. The matrix coefficients
+`rho0 n_f / (rho_f D_f)` stay positive: the system stays symmetric positive definite.
 """
 
 from __future__ import annotations
@@ -334,3 +335,13 @@ def lattice_cover(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float,
             b += w * bb
             inertia += w * ii
     return face_resistance(n, a, b, inertia)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def lattice_cover_boxes(zones: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray,
+                        y1: np.ndarray, spacing: float, out: np.ndarray) -> None:
+    """lattice_cover of each box k, [x0[k], x1[k]] x [y0[k], y1[k]] (m, flat arrays),
+    into out[k] = (n, A, B, C)."""
+    for k in range(x0.size):
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = lattice_cover(
+            zones, x0[k], x1[k], y0[k], y1[k], spacing)

@@ -110,7 +110,7 @@ def test_nothing_porous_without_zones(comm: MPI.Comm) -> None:
 
 def test_falling_head_drains_at_darcys_rate(comm: MPI.Comm) -> None:
     """cases/porous_falling_head.toml at h = 1 cm: the head falls as exp(-K t / L)
-    within 3% (2.5% here; 5.5% when a face across the sample's top edge averaged the
+    within 3% (2.65% here; 5.5% when a face across the sample's top edge averaged the
     resistance by fluid mass instead of in series: kernels/porous.face_resistance)."""
     case = load_case(ROOT / "cases/porous_falling_head.toml",
                      ["grid.cell_size=0.01", "particles.spacing=0.005"])
