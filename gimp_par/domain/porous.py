@@ -72,11 +72,6 @@ class PorousMedium:
         # 1 / D of each face's implicit drag and added mass (kernels/porous.porous_faces)
         self.inv_d = np.ones((gny, gnx, 2))
 
-    def cell_porosity(self, grid: Grid) -> np.ndarray:
-        """The owned cells' porosity, (rows, columns) of grid.owned_cells."""
-        oc, (gi0, gj0) = grid.owned_cells, grid.origin
-        return self.nodes[oc.j0 - gj0:oc.j1 - gj0, oc.i0 - gi0:oc.i1 - gi0, kp.P_NC]
-
     def particle_porosity(self, x: np.ndarray, y: np.ndarray, half_width: float
                           ) -> np.ndarray:
         """The porosity of the particles' domains (squares of half-width m about x, y)."""
