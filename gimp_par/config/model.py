@@ -393,12 +393,20 @@ class Case:
         return sum(b.n_particles(self.particles.spacing) for b in self.fluid.blocks)
 
     @property
+    def sph_reach(self) -> float:
+        """The largest SPH radius a particle can take (m): `sph_radius` spacings, over
+        the square root of the smallest porosity when there are porous zones (a particle
+        in a zone spreads over its pore water's share of the space: docs/method.md,
+        "Porous media")."""
+        n_min = min((z.porosity for z in self.porous), default=1.0)
+        return self.method.sph_radius * self.particles.spacing / math.sqrt(n_min)
+
+    @property
     def ghost_width(self) -> int:
-        """Ghost layer of the grid (cells): G2P's 2 cells, or the farther of the SPH radius
+        """Ghost layer of the grid (cells): G2P's 2 cells, or the farther of the SPH reach
         and the pressure fit radius, plus one."""
         h = self.grid.cell_size
-        reach = max(self.method.sph_radius * self.particles.spacing,
-                    self.method.pressure_fit_radius * h)
+        reach = max(self.sph_reach, self.method.pressure_fit_radius * h)
         return max(2, math.ceil(reach / h - 1e-12) + 1)
 
     @property

@@ -21,6 +21,9 @@ from gimp_par.kernels.boundary import OPEN
 from gimp_par.kernels.gimp import S_MC, S_P
 from gimp_par.kernels.motion import side_faces
 
+# The quintic spline's constant: W = QUINTIC_SIGMA / hs^2 * (its polynomial in r/hs)
+QUINTIC_SIGMA = 7.0 / (478.0 * math.pi)
+
 # Relative determinant below which the 3x3 least-squares normal matrix counts as
 # singular (det / product of its diagonal, a number in [0, 1] for an SPD matrix).
 LS_DET_TOL = 1.0e-6
@@ -284,21 +287,28 @@ def _dwdr_over_r(rr, inv_hs, r2floor):
 
 
 @numba.njit(**_VECTOR, inline="always")
-def _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor, mx, cx, my, cy,
+def _row_image(xa, ya, pa, ra, lo, hi, xs, ys, ps, vs, rs, inv_hs, r2floor, mx, cx, my, cy,
                rho0, gx, gy):
     """sum_b (p_a + p_b') D(q_b') V_b (x_a - x_b') / r_b' over the images
     b' = (mx x_b + cx, my y_b + cy) of b in [lo, hi) of the sorted copies, whose pressure
     is p_b' = p_b + rho0 g.(x_b' - x_b) (hydrostatic mirror); D is the quintic's dW/dr
-    without its constant sigma/hs (q = r/hs)."""
+    without its constant sigma/hs (q = r/hs). With per-particle radii (rs not empty, ra
+    a's radius) each pair takes the mean radius and carries its kernel's constant."""
     sx = 0.0
     sy = 0.0
+    variable = rs.size > 0
     for m in range(lo, hi):
         xb = mx * xs[m] + cx
         yb = my * ys[m] + cy
         dx = xa - xb
         dy = ya - yb
         pb = ps[m] + rho0 * (gx * (xb - xs[m]) + gy * (yb - ys[m]))
-        f = (pa + pb) * vs[m] * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+        if variable:
+            ihs = 6.0 / (ra + rs[m])
+            f = ((pa + pb) * vs[m] * (QUINTIC_SIGMA * ihs * ihs * ihs)
+                 * _dwdr_over_r(dx * dx + dy * dy, ihs, r2floor))
+        else:
+            f = (pa + pb) * vs[m] * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
         sx += f * dx
         sy += f * dy
     return sx, sy
@@ -321,7 +331,7 @@ def _row_min(xa, ya, lo, hi, xs, ys, skip):
 
 
 @numba.njit(**_VECTOR, inline="always")
-def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
+def _image_bins_sum(qx, qy, xa, ya, pa, ra, mx, cx, my, cy, xs, ys, ps, vs, rs, inv_hs,
                     r2floor, cell, x0, y0, ncx, ncy, cell_start, rho0, gx, gy):
     """The image row sums over the 3 x 3 bins around the point (qx, qy) (m)."""
     ix = _bin_index(qx, x0, cell, ncx)
@@ -333,7 +343,7 @@ def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
     for jy in range(max(iy - 1, 0), min(iy + 2, ncy)):
         lo = cell_start[jy * ncx + jx0]
         hi = cell_start[jy * ncx + jx1 + 1]
-        tx, ty = _row_image(xa, ya, pa, lo, hi, xs, ys, ps, vs, inv_hs, r2floor,
+        tx, ty = _row_image(xa, ya, pa, ra, lo, hi, xs, ys, ps, vs, rs, inv_hs, r2floor,
                             mx, cx, my, cy, rho0, gx, gy)
         sx += tx
         sy += ty
@@ -341,7 +351,7 @@ def _image_bins_sum(qx, qy, xa, ya, pa, mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
 
 
 @numba.njit(**_SCALAR)
-def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0, y0,
+def sph_pressure_gradient(xs, ys, ps, vs, rs, order, n_own, n_all, radius, cell, x0, y0,
                           ncx, ncy, cell_start, bnd, lx, ly, h, rho0, gx, gy,
                           want_min, acc_x, acc_y, out_gx, out_gy):
     """SPH pressure gradient (Pa/m), METHOD.md eq. 7, for the owned particles.
@@ -358,6 +368,8 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
     wall (the face level with a) within the radius of a adds the mirror images b' of
     all particles (a's own image included) with p_b' = p_b + rho0 g.(x_b' - x_b) (rho0
     in kg/m^3, g = (gx, gy) m/s^2) and V_b; a corner adds the doubly reflected images.
+    rs: empty, or each particle's own radius (m, sorted like xs, none above ``radius``):
+    a pair then takes the mean of its two radii (docs/method.md, "Porous media").
     Writes out_gx[i], out_gy[i] for the owned particles i = order[k] < n_own. Returns,
     if want_min, the smallest distance (m) within the radius between an owned particle
     and another real one (inf if none; 0 for coincident particles), else inf.
@@ -370,6 +382,8 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
     r2max = radius * radius
     r2floor = 1e-24 * r2max
     dmin2 = np.inf
+    variable = rs.size > 0
+    ra = radius
     for k in range(n_all):
         acc_x[k] = 0.0
         acc_y[k] = 0.0
@@ -378,6 +392,8 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
         ya = ys[k]
         pa = ps[k]
         va = vs[k]
+        if variable:
+            ra = rs[k]
         ix = _bin_index(xa, x0, cell, ncx)
         iy = _bin_index(ya, y0, cell, ncy)
         # two contiguous ranges: the rest of a's bin and the bin east of it, then the
@@ -402,7 +418,12 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
             for m in range(lo, hi):
                 dx = xa - xs[m]
                 dy = ya - ys[m]
-                d = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+                if variable:
+                    ihs = 6.0 / (ra + rs[m])
+                    d = ((pa + ps[m]) * (QUINTIC_SIGMA * ihs * ihs * ihs)
+                         * _dwdr_over_r(dx * dx + dy * dy, ihs, r2floor))
+                else:
+                    d = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
                 fb = d * vs[m]
                 sx += fb * dx
                 sy += fb * dy
@@ -418,6 +439,8 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
         xa = xs[k]
         ya = ys[k]
         pa = ps[k]
+        if variable:
+            ra = rs[k]
         sx = acc_x[k]
         sy = acc_y[k]
         if want_min:
@@ -453,14 +476,18 @@ def sph_pressure_gradient(xs, ys, ps, vs, order, n_own, n_all, radius, cell, x0,
                     my = 1.0 if ky == 0 else -1.0
                     cy = 2.0 * ly if ky == 2 else 0.0
                     # the map is an involution: search the bins around a's image
-                    tx, ty = _image_bins_sum(mx * xa + cx, my * ya + cy, xa, ya, pa,
-                                             mx, cx, my, cy, xs, ys, ps, vs, inv_hs,
+                    tx, ty = _image_bins_sum(mx * xa + cx, my * ya + cy, xa, ya, pa, ra,
+                                             mx, cx, my, cy, xs, ys, ps, vs, rs, inv_hs,
                                              r2floor, cell, x0, y0, ncx, ncy, cell_start,
                                              rho0, gx, gy)
                     sx += tx
                     sy += ty
-        out_gx[a] = coef * sx
-        out_gy[a] = coef * sy
+        if variable:  # each pair carried its own kernel constant
+            out_gx[a] = sx
+            out_gy[a] = sy
+        else:
+            out_gx[a] = coef * sx
+            out_gy[a] = coef * sy
     return math.sqrt(dmin2)
 
 

@@ -48,6 +48,9 @@ class Physics:
     air_density_ratio: float
     wall_beta_width: float  # m
     sph_velocity_base: str = "grid"  # "grid" or "particle" (docs/method.md section 6)
+    # m: the largest SPH radius of a particle; above sph_radius only with porous zones,
+    # where each particle's radius scales with its share of the space (sph_radii)
+    sph_reach: float = 0.0
     scheme: str = "rate"  # "rate" or "paper": how alpha acts in time (flip_fraction)
 
     @property
@@ -104,7 +107,7 @@ class Stepper:
         g = grid
         # SPH cell list covering the ghosted region plus the radius, bins of side r (at
         # K x K particles per cell r < h: bins of h would scan 2-4x the candidates)
-        r = physics.sph_radius
+        r = max(physics.sph_radius, physics.sph_reach)
         self.bin = r  # the search covers the 3 x 3 bins around a particle: side >= r
         gx0, gx1 = g.ghost_nodes.i0 * g.h - r, g.ghost_nodes.i1 * g.h + r
         gy0, gy1 = g.ghost_nodes.j0 * g.h - r, g.ghost_nodes.j1 * g.h + r
@@ -112,7 +115,8 @@ class Stepper:
         self.nbins = (math.ceil((gx1 - gx0) / self.bin), math.ceil((gy1 - gy0) / self.bin))
         self.cell_start = np.zeros(self.nbins[0] * self.nbins[1] + 1, np.int64)
         self.air_mass = physics.air_density_ratio * physics.rho0 * g.h * g.h
-        self.grad_factor = sph.lattice_gradient_factor(physics.spacing, r)
+        # on the reference lattice: a particle's radius is sph_radius of its own spacings
+        self.grad_factor = sph.lattice_gradient_factor(physics.spacing, physics.sph_radius)
         self.clip_negative = True
         self.light_ref = light_phase_reference(g, physics.gravity)
         # the rigid porous medium (gimp_par/domain/porous.py), None without porous zones
@@ -291,14 +295,20 @@ class Stepper:
             else:
                 self._gauge_closed(state)
             t0 = T.add("sph", t0)
-            allp = self.exchanger.exchange_ghosts(p, ph.sph_radius)
+            allp = self.exchanger.exchange_ghosts(p, self.bin)
             t0 = T.add("ghosts", t0)
             n_all = allp["x"].size
+            radii = self.work("radii", 0)
             if self.porous is not None:
                 # eq. 7's V_b is the particle's share of the whole space, its fluid
-                # volume over the porosity there (docs/method.md, "Porous media")
+                # volume over the porosity there, and its radius spans as many of its
+                # spacings sqrt(V_b) as in clear water (docs/method.md, "Porous media")
                 allp["vol"] /= self.porous.particle_porosity(allp["x"], allp["y"],
                                                              self.half_width)
+                radii = self.work("radii", n_all)
+                np.sqrt(allp["vol"], out=radii)
+                radii *= ph.sph_radius / ph.spacing
+                np.minimum(radii, self.bin, out=radii)
             if self.clip_negative:
                 # eq. 7 repels only with positive pressure; negative pressure would attract
                 # particles (tensile instability), so it enters the SPH term as 0
@@ -320,16 +330,21 @@ class Stepper:
             ps, vs = self.work("ps", n_all), self.work("vs", n_all)
             sph.gather_by_bin(order, n_all, allp["x"], allp["y"], allp["p"], allp["vol"],
                               xs, ys, ps, vs)
+            rs = self.work("rs", 0)
+            if radii.size:
+                rs = self.work("rs", n_all)
+                rs[:] = radii[order[:n_all]]
             lx, ly = g.length
             min_dist = sph.sph_pressure_gradient(
                 xs,
                 ys,
                 ps,
                 vs,
+                rs,
                 order,
                 n,
                 n_all,
-                ph.sph_radius,
+                self.bin,
                 self.bin,
                 self.bin_origin[0],
                 self.bin_origin[1],

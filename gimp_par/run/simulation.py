@@ -127,6 +127,7 @@ class Simulation:
             air_density_ratio=case.method.air_density_ratio,
             wall_beta_width=case.method.wall_beta_width * h,
             sph_velocity_base=case.method.sph_velocity_base,
+            sph_reach=case.sph_reach,
             scheme=case.method.scheme,
         )
         # omega^2 = sph_stiffness * P of the SPH term's fastest lattice mode (1/s^2 per
@@ -428,6 +429,14 @@ class Simulation:
             local[slot.MAX_SPEED] = vmax if finite else 0.0
             local[slot.NON_FINITE] = 0.0 if finite else 1.0
             pmax = float(p.p.max()) if self.physics.has_sph else 0.0
+            if self.physics.has_sph and self.porous is not None:
+                # omega^2 scales as P / s_a^2, s_a^2 = V_a / n_a the particle's share of
+                # the space (docs/method.md, "Porous media"): the pressure seen at the
+                # reference spacing s
+                share = p.vol[:p.n] / self.porous.particle_porosity(
+                    p.x[:p.n], p.y[:p.n], self.stepper.half_width)
+                s = self.physics.spacing
+                pmax = float(np.max(p.p[:p.n] * (s * s / share)))
             local[slot.MAX_PRESSURE] = pmax if math.isfinite(pmax) and pmax > 0.0 else 0.0
         local[slot.ESCAPED] = lost
         local[slot.GHOST_WIDTH] = bad

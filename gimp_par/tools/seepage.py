@@ -1,6 +1,6 @@
 """Steady seepage through a rectangular porous dam (issue 22, validation 3): what
 `python -m gimp_par.checks dupuit_dam RUN` reads from a finished run's snapshots
-(cases/dupuit_dam.toml; docs/validation_dupuit.md).
+(cases/dupuit_dam.toml; docs/validation.md, "Dupuit dam").
 
 One porous zone standing on the floor is the dam, `[x0, x1]`, L = x1 - x0 long; the
 reservoirs are the clear water left of it (upstream) and right of it (downstream; none

@@ -32,8 +32,9 @@ def boundary_kinds(walls, lx, ly, h):
 
 
 def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, -G),
-             want_min=True):
-    """Cell list over [-radius, lx+radius] x [-radius, ly+radius], then the gradient."""
+             want_min=True, radii=None):
+    """Cell list over [-radius, lx+radius] x [-radius, ly+radius], then the gradient
+    (with per-particle radii, none above `radius`, if `radii` is given)."""
     n = len(x)
     n_own = n if n_own is None else n_own
     cell = radius
@@ -45,18 +46,20 @@ def gradient(x, y, p, vol, radius, walls, lx, ly, n_own=None, rho0=RHO, g=(0.0, 
     sph.build_cell_list(x, y, n, cell, x0, y0, ncx, ncy, cs, co)
     xs, ys, ps, vs = (np.full(n, np.nan) for _ in range(4))
     sph.gather_by_bin(co, n, x, y, p, vol, xs, ys, ps, vs)
+    rs = np.empty(0) if radii is None else np.asarray(radii, float)[co]
     ox = np.full(n, np.nan)
     oy = np.full(n, np.nan)
     dmin = sph.sph_pressure_gradient(
-        xs, ys, ps, vs, co, n_own, n, radius, cell, x0, y0, ncx, ncy, cs,
+        xs, ys, ps, vs, rs, co, n_own, n, radius, cell, x0, y0, ncx, ncy, cs,
         boundary_kinds(walls, lx, ly, radius), lx, ly, radius, rho0, g[0], g[1], want_min,
         np.full(n, np.nan), np.full(n, np.nan), ox, oy)
     return ox, oy, dmin
 
 
-def brute_gradient(x, y, p, vol, radius, walls, lx, ly, rho0=RHO, g=(0.0, -G)):
-    """O(N^2) reference with explicit mirror particles (same rules as the kernel)."""
-    hs = radius / 3.0
+def brute_gradient(x, y, p, vol, radius, walls, lx, ly, rho0=RHO, g=(0.0, -G),
+                   radii=None):
+    """O(N^2) reference with explicit mirror particles (same rules as the kernel; a pair
+    takes the mean of its radii if `radii` is given)."""
     n = len(x)
     ox, oy = np.zeros(n), np.zeros(n)
     for a in range(n):
@@ -79,7 +82,9 @@ def brute_gradient(x, y, p, vol, radius, walls, lx, ly, rho0=RHO, g=(0.0, -G)):
                     xb, yb = mx * x[b] + cx, my * y[b] + cy
                     dx, dy = x[a] - xb, y[a] - yb
                     r = math.hypot(dx, dy)
-                    if r >= radius or r == 0.0:
+                    rab = radius if radii is None else 0.5 * (radii[a] + radii[b])
+                    hs = rab / 3.0
+                    if r >= rab or r == 0.0:
                         continue
                     pb = p[b] + rho0 * (g[0] * (xb - x[b]) + g[1] * (yb - y[b]))
                     f = (p[a] + pb) * sph.quintic_dwdr(r, hs) * vol[b] / r
@@ -359,6 +364,54 @@ def test_mirrors_match_brute_force_and_dmin_ignores_mirrors():
         dd = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
         np.fill_diagonal(dd, np.inf)
         assert dmin == dd.min()
+
+
+def test_per_particle_radii_match_brute_force():
+    # each pair takes the mean of its radii, wall images included
+    rng = np.random.default_rng(5)
+    nx, ny = 9, 8
+    lx, ly = nx * S, ny * S
+    x, y = lattice(nx, ny, S)
+    x += rng.uniform(-0.3, 0.3, x.size) * S
+    y += rng.uniform(-0.3, 0.3, y.size) * S
+    p = rng.uniform(1.0e3, 3.0e3, x.size)
+    vol = rng.uniform(0.8, 1.2, x.size) * S * S
+    radii = rng.uniform(0.7, 1.0, x.size) * R
+    for walls in ([1, 1, 1, 1], [0, 1, 0, 1]):
+        gx, gy, _ = gradient(x, y, p, vol, R, walls, lx, ly, g=(1.5, -G), radii=radii)
+        bx, by = brute_gradient(x, y, p, vol, R, walls, lx, ly, g=(1.5, -G), radii=radii)
+        scale = np.max(np.hypot(bx, by))
+        assert np.max(np.abs(gx - bx)) < 1e-12 * scale
+        assert np.max(np.abs(gy - by)) < 1e-12 * scale
+    # all radii equal to R: the uniform kernel's result, to rounding
+    gx, gy, _ = gradient(x, y, p, vol, R, [1, 1, 1, 1], lx, ly, radii=np.full(x.size, R))
+    ux, uy, _ = gradient(x, y, p, vol, R, [1, 1, 1, 1], lx, ly)
+    assert np.max(np.abs(gx - ux) + np.abs(gy - uy)) < 1e-12 * np.max(np.hypot(ux, uy))
+
+
+def test_radius_in_own_spacings_keeps_a_spread_lattice_exact():
+    # pore water that entered a zone of porosity n spreads to the spacing s / sqrt(n),
+    # each particle standing for the space V / n (docs/method.md, "Porous media"). A
+    # radius fixed at 2.7 s then spans 1.89 of its spacings and eq. 7 feels only part of
+    # a linear pressure; 2.7 of its own spacings give the lattice's exact gradient again
+    n = 0.49
+    s = S / math.sqrt(n)
+    r0 = 2.7 * S
+    x, y = lattice(24, 24, s)
+    ax, ay = 3.0e5, -9.8e3
+    p = 2.0e3 + ax * x + ay * y
+    vol = np.full(x.size, s * s)  # V / n
+    kappa = sph.lattice_gradient_factor(S, r0)
+    inner = (x > 5 * s) & (x < 19 * s) & (y > 5 * s) & (y < 19 * s)
+    radii = np.full(x.size, r0 / math.sqrt(n))
+    gx, gy, _ = gradient(x, y, p, vol, r0 / math.sqrt(n), [0, 0, 0, 0], 24 * s, 24 * s,
+                         radii=radii)
+    assert np.max(np.abs(kappa * gx[inner] / ax - 1.0)) < 1e-9
+    assert np.max(np.abs(kappa * gy[inner] / ay - 1.0)) < 1e-9
+    fx, fy, _ = gradient(x, y, p, vol, r0, [0, 0, 0, 0], 24 * s, 24 * s)
+    fixed = kappa * fx[inner] / ax
+    print("fixed radius: gradient ratio", fixed.min(), fixed.max())
+    assert np.all(np.abs(fixed - 1.0) > 0.05)
 
 
 def test_order_independence_and_ghosts():

@@ -1,14 +1,14 @@
 """Steady seepage through a rectangular porous dam (issue 22, validation 3;
-cases/dupuit_dam.toml, `python -m gimp_par.checks dupuit_dam`, docs/validation_dupuit.md).
+cases/dupuit_dam.toml, `python -m gimp_par.checks dupuit_dam`, docs/validation.md).
 
-The case at h = 1 cm (2 x 2 particles per cell) for 10 s, the check's window its second
-half. The discharge misses the check's 3% of Charnyi's `K (h1^2 - h2^2) / (2 L)` (with
-the measured levels) at every resolution tried: -4.4%, -5.9%, -6.8% at h = 10, 5,
-2.5 mm over 8-16 s; the pore water in the dam is 14% denser than rho, and half the SPH
-share (method.beta = 0.5) brings h = 5 mm to -3.6%. So this copy asserts the stated
-bound Q_BOUND = 6% (a regression beyond the measured error fails), the levels held at
-the crests, and the discharge the same through both sections, in both halves of the
-window and over the weir (mass balance). One rank: a subprocess run of about 35 s.
+The case at h = 1 cm (2 x 2 particles per cell) for 14 s, the check's window its second
+half. The discharge is within the check's 3% of Charnyi's `K (h1^2 - h2^2) / (2 L)` (with
+the measured levels), and the pore water in the dam within 5% of rho: QERR_HERE and
+DENSITY_HERE below. With the SPH radius fixed in clear-water spacings (before each
+particle took its own, docs/method.md "The SPH radius in a zone") both failed: q -6.2%,
+pore water 1.14 rho. Also: the levels held at the crests, and the discharge the same
+through both sections, in both halves of the window and over the weir (mass balance).
+One rank: a subprocess run of about 25 s.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ pytestmark = pytest.mark.serial_only
 COARSE = ["--set", "grid.cell_size=0.01", "--set", "particles.spacing=0.005",
           "--set", "time.end=14", "--set", "output.interval=0.2"]
 CRESTS = (0.10, 0.05)  # m: the left outflow's and the right outflow's lower ends
-Q_BOUND = 0.06  # the discharge's error here (the check's tolerance, 3%, is not met)
+DENSITY_BOUND = 0.05  # the pore water's density in the dam, relative to rho
 
 
 @pytest.fixture(scope="module")
@@ -48,12 +48,18 @@ def result(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return r
 
 
-def test_discharge_within_the_stated_bound(result: dict) -> None:
+def test_discharge_within_three_percent(result: dict) -> None:
     q, q_d = result["q_m2_s"], result["q_dupuit_m2_s"]
     assert result["figures"]["q_error"]["tolerance"] == seepage.DUPUIT_TOLERANCE == 0.03
-    assert -Q_BOUND < (q - q_d) / q_d < 0.0, (q, q_d)  # low, as measured
-    assert result["exit_code"] == (0 if abs(q - q_d) / q_d <= 0.03 else 1)
+    assert abs(q - q_d) / q_d < 0.03, (q, q_d)
+    assert result["exit_code"] == 0
     assert Path(result["plot"]).is_file()
+
+
+def test_pore_water_spreads_to_the_porosity(result: dict) -> None:
+    """The particles that entered the dam stand for n times the clear water's number
+    density: the pore water's density stays near rho."""
+    assert abs(result["pore_density"] - 1.0) < DENSITY_BOUND, result["pore_density"]
 
 
 def test_levels_held_at_the_crests(result: dict) -> None:

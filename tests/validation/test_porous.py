@@ -110,8 +110,10 @@ def test_nothing_porous_without_zones(comm: MPI.Comm) -> None:
 
 def test_falling_head_drains_at_darcys_rate(comm: MPI.Comm) -> None:
     """cases/porous_falling_head.toml at h = 1 cm: the head falls as exp(-K t / L)
-    within 3% (2.65% here; 5.5% when a face across the sample's top edge averaged the
-    resistance by fluid mass instead of in series: kernels/porous.face_resistance)."""
+    within 1.5%, half the issue's 3% (0.75% here; 2.5% with the SPH radius fixed in
+    clear-water spacings instead of each particle's own, docs/method.md "The SPH radius
+    in a zone"; 5.5% when a face across the sample's top edge averaged the resistance by
+    fluid mass instead of in series: kernels/porous.face_resistance)."""
     case = load_case(ROOT / "cases/porous_falling_head.toml",
                      ["grid.cell_size=0.01", "particles.spacing=0.005"])
     out = Rows()
@@ -119,4 +121,4 @@ def test_falling_head_drains_at_darcys_rate(comm: MPI.Comm) -> None:
     ts = {k: np.array([r[k] for r in out.rows], float) for k in out.rows[0]}
     r = checks.porous_falling_head(case, ts)
     assert r["K_over_L_per_s"] == pytest.approx(G * K / NU / 0.1)
-    assert r["figures"]["rate_error"][0] < 0.03, r
+    assert r["figures"]["rate_error"][0] < 0.015, r
