@@ -44,6 +44,7 @@ from gimp_par.errors import EXIT_BAD_INPUT, SIMULATION_FAILURES, CaseError
 from gimp_par.run import rundir
 from gimp_par.run.health import ENERGY_GROWTH_LIMIT, energy_growth_exceeds, energy_scale
 from gimp_par.run.output import RUN_FILE, TIMING_FILE
+from gimp_par.tools.validate import is_collapsing_column
 
 RESOLUTION = "resolution"
 """Sweep key for a/h: grid.cell_size = particles.spacing = a / value."""
@@ -186,20 +187,22 @@ def slug_for(params: Mapping[str, str]) -> str:
 
 
 def resolve_base(base: str, study_path: Path) -> Path:
-    """The base case file: absolute as given; else relative to the study file's
-    directory's parent (the project root for studies/*.toml), else to the cwd."""
+    """The base case file: absolute as given; else relative to the study file's own
+    directory, then to that directory's parent (the project root for studies/*.toml),
+    then to the cwd."""
     p = Path(base)
     if p.is_absolute():
         if p.is_file():
             return p
         raise CaseError("base", base, "file not found")
-    root = study_path.resolve().parent.parent
-    for cand in (root / p, Path.cwd() / p):
+    here = study_path.resolve().parent
+    root = here.parent
+    for cand in (here / p, root / p, Path.cwd() / p):
         if cand.is_file():
             return cand.resolve()
     raise CaseError(
-        "base", base, f"not found relative to {root} (the study directory's parent) or the cwd"
-    )
+        "base", base, f"not found relative to {here} (the study's directory), {root} or "
+        "the cwd")
 
 
 def _number(key: str, v: object, what: str, lo_open: float | None = 0.0) -> float:
@@ -246,13 +249,13 @@ def _base_value(case: Any, key: str) -> object:
 
 
 def _is_dam_break(case: Any) -> bool:
-    """Auto rule for the Martin & Moyce figures: one fluid block in the bottom-left
-    corner that leaves free floor to its right (cases/dam_break*.toml)."""
-    blocks = case.fluid.blocks
-    if len(blocks) != 1:
+    """Auto rule for the Martin & Moyce figures: the collapsing column of
+    cases/dam_break*.toml (validate.is_collapsing_column: no obstacle, port or porous
+    zone in the way) with the data's n^2 = 2."""
+    if not is_collapsing_column(case):
         return False
-    b = blocks[0]
-    return b.x0 == 0.0 and b.y0 == 0.0 and b.x1 < case.tank.width
+    b = case.fluid.blocks[0]
+    return abs((b.y1 - b.y0) / (b.x1 - b.x0) - 2.0) <= 1e-6
 
 
 def _expand(

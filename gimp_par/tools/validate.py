@@ -27,6 +27,7 @@ import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -146,18 +147,24 @@ def evaluate(run_dir: Path) -> dict[str, float]:
     return out
 
 
-def dam_break_geometry(run_dir: Path) -> Geometry | None:
-    """The geometry of a run that is a Martin & Moyce dam break, the flow the reference
-    data describe: one fluid block at rest standing on the bottom against the left wall,
-    n^2 = 2, gravity straight down, no inflow, outflow or obstacle. None for any other run
-    (run_geometry would read the first block of any case)."""
-    case = rundir.read_case(run_dir)
-    if len(case.fluid.blocks) != 1 or case.ports or case.obstacles:
-        return None
+def is_collapsing_column(case: Any) -> bool:
+    """The scene of Martin & Moyce's dam breaks, at any n^2: one fluid block at rest
+    standing on the bottom against the left wall, free floor to its right, gravity
+    straight down, no inflow, outflow, obstacle or porous zone."""
+    if len(case.fluid.blocks) != 1 or case.ports or case.obstacles or case.porous:
+        return False
     b = case.fluid.blocks[0]
     at_rest = (b.u, b.v, b.omega, b.amplitude, b.taylor_green, *b.gradient) == (0.0,) * 9
     gx, gy = case.physics.gravity
-    if not (at_rest and b.x0 == 0.0 and b.y0 == 0.0 and gx == 0.0 and gy < 0.0):
+    return (at_rest and b.x0 == 0.0 and b.y0 == 0.0 and b.x1 < case.tank.width
+            and gx == 0.0 and gy < 0.0)
+
+
+def dam_break_geometry(run_dir: Path) -> Geometry | None:
+    """The geometry of a run that is a Martin & Moyce dam break, the flow the reference
+    data describe: a collapsing column (is_collapsing_column) with n^2 = 2. None for any
+    other run (run_geometry would read the first block of any case)."""
+    if not is_collapsing_column(rundir.read_case(run_dir)):
         return None
     geo = run_geometry(run_dir)
     return geo if abs(geo.n2 - 2.0) <= 1e-6 else None

@@ -237,6 +237,21 @@ def test_the_shipped_study_files_are_valid() -> None:
         load_case(ROOT / "cases" / "dam_break_cfl.toml", list(r.overrides))
 
 
+@pytest.mark.parametrize("case, expected", [
+    ("dam_break_cfl", True), ("dam_break", True), ("dam_break_obstacle", False),
+    ("lobovsky_2014", False), ("porous_dam_break", False), ("hydrostatic", False)])
+def test_martin_moyce_figures_only_for_their_scene(tmp_path: Path, case: str,
+                                                   expected: bool) -> None:
+    """The study reports errors against Martin & Moyce only for their collapsing column
+    at n^2 = 2: not with a block in the way (it stops the front), nor for another
+    column's aspect ratio (Lobovsky's n^2 = 0.5)."""
+    path = tmp_path / "studies" / "s.toml"
+    path.parent.mkdir()
+    path.write_text(f'name = "s"\nbase = "{ROOT / "cases" / (case + ".toml")}"\n'
+                    '[sweep]\n"time.cfl" = [0.5]\n')
+    assert load_study(path).dam_break is expected
+
+
 # -- end to end -------------------------------------------------------------------------
 
 
