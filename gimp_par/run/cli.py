@@ -307,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         log(comm, f"  preset {case.preset}: sets {chosen} (the case's own keys win)")
     for warning in sim.setup_warnings():
         log(comm, f"  warning: {warning}")
+    step0, t_start = sim.loop.step, sim.loop.t  # a restart's checkpoint, else 0
     try:
         lp = sim.run(max_steps=args.max_steps, progress=not args.quiet,
                      restarted=restart_meta is not None)
@@ -328,10 +329,16 @@ def main(argv: list[str] | None = None) -> int:
     phases = sim.phase_times()
     out.finish("completed", f"{lp.step} steps in {wall:.2f} s")
     if rank == 0:
-        summary = {"steps": lp.step, "time": lp.t, "wall_s": wall, "phases_s": phases,
+        # steps: since t = 0; the wall time, phases and limits: this run's steps only
+        summary = {"steps": lp.step, "steps_this_run": lp.step - step0, "time": lp.t,
+                   "wall_s": wall, "phases_s": phases,
                    "step_limits": sim.dt_limit_steps}
         (run_dir / TIMING_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-    log(comm, f"done: t = {lp.t:.6g} s in {lp.step} steps, {wall:.2f} s wall")
+    if restart_meta is None:
+        log(comm, f"done: t = {lp.t:.6g} s in {lp.step} steps, {wall:.2f} s wall")
+    else:  # the wall time and the step limits below count this run's steps only
+        log(comm, f"done: t = {lp.t:.6g} s at step {lp.step}: {lp.step - step0} steps "
+                  f"since the restart at t = {t_start:.6g} s, {wall:.2f} s wall")
     log(comm, "  steps by what bound them: " + ", ".join(
         f"{k} {n}" for k, n in sorted(sim.dt_limit_steps.items(), key=lambda kv: -kv[1])))
     log(

@@ -118,6 +118,15 @@ def test_kill_9_then_restart_is_bit_identical(tmp_path: Path, reference: Path) -
     a, b = final_particles(reference), final_particles(out)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+    # the summary says which steps its wall time covers: those since the checkpoint
+    done = re.search(r"done: t = \S+ s at step (\d+): (\d+) steps since the restart at "
+                     r"t = (\S+) s", res.stderr)
+    assert done, res.stderr
+    step, since, t_ckpt = int(done[1]), int(done[2]), float(done[3])
+    assert 0 < since < step and 0.0 < t_ckpt
+    timing = json.loads((out / "timing.json").read_text())
+    assert (timing["steps"], timing["steps_this_run"]) == (step, since)
+    assert sum(timing["step_limits"].values()) == since
 
 
 def test_sigterm_stops_cleanly_with_a_checkpoint_and_restart_matches(
