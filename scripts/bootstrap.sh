@@ -12,7 +12,8 @@ set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 venv=${GIMP_PAR_VENV:-$root/.venv}
 constraints=$root/scripts/constraints.txt
-log() { printf '[bootstrap] %s\n' "$*" >&2; }
+# each line carries the seconds since the start, so a cold install shows where it goes
+log() { printf '[bootstrap %4ds] %s\n' "$SECONDS" "$*" >&2; }
 
 # 1. system packages ----------------------------------------------------------------
 apt_pkgs=(build-essential pkg-config mpich libmpich-dev libopenblas-dev libhdf5-mpich-dev)
