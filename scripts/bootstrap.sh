@@ -48,23 +48,27 @@ if ! have numpy numba cython pkgconfig; then
   pipi -U pip setuptools wheel packaging
   pipi numpy numba cython pkgconfig
 fi
+# The Cython extensions (mpi4py, petsc4py, h5py) compile without debug information:
+# Python's own CFLAGS carry -g, which on petsc4py's one large C file adds a third to
+# the compile (petsc4py measured alone: 284 s with -g0 against 385 s; the same -O3 code)
+nodebug="${CFLAGS:-} -g0"
 if ! have mpi4py; then
-  log "building mpi4py against MPICH (about 2 min cold)"
-  MPICC=mpicc.mpich CC=mpicc.mpich pipi --no-binary mpi4py mpi4py
+  log "building mpi4py against MPICH (about 1 min cold)"
+  CFLAGS=$nodebug MPICC=mpicc.mpich CC=mpicc.mpich pipi --no-binary mpi4py mpi4py
 fi
 if ! have petsc; then
-  log "building PETSc from source (about 5 min cold)"
+  log "building PETSc from source (about 7 min cold)"
   PETSC_CONFIGURE_OPTIONS="--with-fc=0 --with-cxx=0 --with-cuda=0 --with-cudac=0 --with-x=0 --with-debugging=0 COPTFLAGS=-O3" \
     MPICC=mpicc.mpich pipi petsc
 fi
 if ! have petsc4py; then
-  log "building petsc4py (about 5 min cold)"
-  pipi petsc4py
+  log "building petsc4py (about 4 min cold)"
+  CFLAGS=$nodebug pipi petsc4py
 fi
 if ! "$py" -c 'import h5py, sys; sys.exit(0 if h5py.get_config().mpi else 1)' 2>/dev/null; then
   log "building parallel h5py against MPICH's HDF5 (about 2 min cold)"
-  HDF5_MPI=ON HDF5_PKGCONFIG_NAME=hdf5-mpich H5PY_SETUP_REQUIRES=0 CC=mpicc.mpich \
-    pipi --no-build-isolation --no-binary h5py h5py
+  CFLAGS=$nodebug HDF5_MPI=ON HDF5_PKGCONFIG_NAME=hdf5-mpich H5PY_SETUP_REQUIRES=0 \
+    CC=mpicc.mpich pipi --no-build-isolation --no-binary h5py h5py
 fi
 if ! have matplotlib pytest ruff hypothesis; then
   log "installing matplotlib, pytest, ruff, hypothesis"
