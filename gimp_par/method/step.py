@@ -49,7 +49,7 @@ class Physics:
     wall_beta_width: float  # m
     sph_velocity_base: str = "grid"  # "grid" or "particle" (docs/method.md section 6)
     # m: the largest SPH radius of a particle; above sph_radius only with porous zones,
-    # where each particle's radius scales with its share of the space (sph_radii)
+    # where each particle's radius scales with its share of the space (Stepper.step)
     sph_reach: float = 0.0
     scheme: str = "rate"  # "rate" or "paper": how alpha acts in time (flip_fraction)
 
