@@ -62,8 +62,11 @@ if ! have petsc; then
     MPICC=mpicc.mpich pipi petsc
 fi
 if ! have petsc4py; then
-  log "building petsc4py (about 4 min cold)"
-  CFLAGS=$nodebug pipi petsc4py
+  # without build isolation: in an isolated build environment pip fetches the newest
+  # PETSc of the range petsc4py asks for (the constraints do not reach it) and builds it a
+  # second time, with Fortran and the default options (measured: about 8 min more)
+  log "building petsc4py (about 5 min cold)"
+  CFLAGS=$nodebug pipi --no-build-isolation petsc4py
 fi
 if ! "$py" -c 'import h5py, sys; sys.exit(0 if h5py.get_config().mpi else 1)' 2>/dev/null; then
   log "building parallel h5py against MPICH's HDF5 (about 2 min cold)"
