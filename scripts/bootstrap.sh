@@ -57,7 +57,7 @@ if ! have mpi4py; then
   CFLAGS=$nodebug MPICC=mpicc.mpich CC=mpicc.mpich pipi --no-binary mpi4py mpi4py
 fi
 if ! have petsc; then
-  log "building PETSc from source (about 7 min cold)"
+  log "building PETSc from source (about 8 min cold)"
   PETSC_CONFIGURE_OPTIONS="--with-fc=0 --with-cxx=0 --with-cuda=0 --with-cudac=0 --with-x=0 --with-debugging=0 COPTFLAGS=-O3" \
     MPICC=mpicc.mpich pipi petsc
 fi
@@ -93,7 +93,7 @@ fi
 # the numba kernels, compiled once into numba's cache (the __pycache__ folders next to
 # them), so that the first run does not pay for it: a 2-rank dam break of 0.01 s
 if ! ls "$root"/gimp_par/kernels/__pycache__/*.nbi > /dev/null 2>&1; then
-  log "compiling the numba kernels once (about 70 s cold on 2 cores)"
+  log "compiling the numba kernels once (about 40-70 s cold on 2 cores)"
   warm=$(mktemp -d)
   if ! (cd "$root" && mpiexec.mpich -n 2 "$py" -m gimp_par cases/dam_break_preset.toml \
         --set preset=fast --set time.end=0.01 --quiet --out "$warm/run") > "$warm/log" 2>&1; then
