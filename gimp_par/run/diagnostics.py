@@ -155,30 +155,32 @@ def mass_spread(
 
 
 def _axis_weights(f: float, n: int, h: float, kind_lo: int, kind_hi: int
-                  ) -> tuple[list[tuple[int, float]], float]:
+                  ) -> tuple[list[tuple[int, float]], float, tuple[float, float]]:
     """Weights of the cell centres along one axis for the fractional centre index
-    `f = x / h - 1/2` of a probe, and the factor of `G = rho g_axis` (Pa/m) to add.
+    `f = x / h - 1/2` of a probe, the factor of `G = rho g_axis` (Pa/m) to add, and the
+    weight of an open side's boundary pressure with that side's coordinate (m).
 
     Between two centres: linear interpolation. Within half a cell of a side (f < 0 or
     f > n - 1): a side that prescribes its normal velocity (wall, inflow) takes the
     quadratic through the two nearest centres whose slope at the side is the wall-normal
     momentum balance `dp/dx = rho g_x` (one centre: that slope from the nearest one); an
-    open side takes the line from the nearest centre to p = 0 on the side.
+    open side takes the line from the nearest centre to the boundary pressure `p_b` the
+    solve holds on the side (docs/method.md section 4).
     """
     if 0.0 <= f <= n - 1:
         i0 = min(max(int(np.floor(f)), 0), max(n - 2, 0))
         t = f - i0
-        return ([(i0, 1.0 - t), (i0 + 1, t)] if n > 1 else [(0, 1.0)]), 0.0
+        return ([(i0, 1.0 - t), (i0 + 1, t)] if n > 1 else [(0, 1.0)]), 0.0, (0.0, 0.0)
     lo = f < 0.0
     i1, i2 = (0, 1) if lo else (n - 1, n - 2)
     d1 = 0.5 * h if lo else -0.5 * h  # first centre's offset from the side (m)
     r = min(max(2.0 * ((f + 0.5) if lo else (n - 0.5 - f)), 0.0), 1.0)  # probe offset / d1
-    if (kind_lo if lo else kind_hi) == OPEN:  # open: p = 0 on the side
-        return [(i1, r)], 0.0
+    if (kind_lo if lo else kind_hi) == OPEN:  # open: the line to p_b on the side
+        return [(i1, r)], 0.0, (1.0 - r, 0.0 if lo else n * h)
     if n == 1:
-        return [(i1, 1.0)], (r - 1.0) * d1
+        return [(i1, 1.0)], (r - 1.0) * d1, (0.0, 0.0)
     return ([(i1, (9.0 - r * r) / 8.0), (i2, (r * r - 1.0) / 8.0)],
-            -d1 * (1.0 - r) * (3.0 - r) / 4.0)
+            -d1 * (1.0 - r) * (3.0 - r) / 4.0, (0.0, 0.0))
 
 
 def probe_pressures(
@@ -194,6 +196,7 @@ def probe_pressures(
     bkind: np.ndarray,
     gravity: tuple[float, float],
     rho_floor: float,
+    light: tuple[float, float] | None = None,
 ) -> dict[str, float]:
     """The pressure (Pa) at each named probe point, on every rank (docs/method.md section 8).
 
@@ -202,8 +205,15 @@ def probe_pressures(
     (`_axis_weights`), so a probe on a wall reads the wall pressure. The side's kind is
     that of its boundary face next to the probe (`bkind[side, k]`: BoundaryArrays.kind,
     PRESCRIBED or OPEN). The density of the momentum balance is the probe cell's
-    `max(m_c / h^2, rho_floor)` (kg/m^3). The rank owning the probe's cell computes it.
+    `max(m_c / h^2, rho_floor)` (kg/m^3). An open side holds the light phase's
+    hydrostatic pressure `eps_rho (ref + g.x)`, `light = (eps_rho kg/m^3, ref m^2/s^2)`
+    (0 without). The rank owning the probe's cell computes it.
     """
+    def boundary_pressure(x: float, y: float) -> float:
+        if light is None:
+            return 0.0
+        return light[0] * (light[1] + gravity[0] * x + gravity[1] * y)
+
     vals = np.zeros(len(probes))
     ci0, ci1, cj0, cj1 = owned
     gi0, gj0 = origin
@@ -212,13 +222,17 @@ def probe_pressures(
         i, j = min(max(i, 0), nxc - 1), min(max(j, 0), nyc - 1)
         if not (ci0 <= i < ci1 and cj0 <= j < cj1):
             continue
-        wx, cx = _axis_weights(px / h - 0.5, nxc, h, int(bkind[0, j]), int(bkind[1, j]))
-        wy, cy = _axis_weights(py / h - 0.5, nyc, h, int(bkind[2, i]), int(bkind[3, i]))
+        wx, cx, (ox, x_side) = _axis_weights(px / h - 0.5, nxc, h, int(bkind[0, j]),
+                                             int(bkind[1, j]))
+        wy, cy, (oy, y_side) = _axis_weights(py / h - 0.5, nyc, h, int(bkind[2, i]),
+                                             int(bkind[3, i]))
         rho = max(float(state[j - gj0, i - gi0, S_MC]) / (h * h), rho_floor)
-        acc = 0.0
+        acc = ox * boundary_pressure(x_side, py) if ox else 0.0
         for ii, a in wx:
             for jj, b in wy:
                 acc += a * b * float(state[jj - gj0, ii - gi0, S_P])
+            if oy:
+                acc += a * oy * boundary_pressure((ii + 0.5) * h, y_side)
         # the y operator's constant passes through the x weights (Lx(Ly p))
         vals[k] = acc + rho * (cy * gravity[1] * sum(a for _, a in wx) + cx * gravity[0])
     comm.Allreduce(MPI.IN_PLACE, vals, op=MPI.SUM)

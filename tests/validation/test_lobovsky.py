@@ -30,17 +30,21 @@ NX, NY, H = 12, 10, 0.01  # cells, cell size (m): a 0.12 x 0.1 m tank
 WIDTH, HEIGHT = NX * H, NY * H
 
 
-def _bkind(top_open: bool = True) -> np.ndarray:
-    """Boundary face kinds [side, k]: walls on the left, right and bottom; top open or wall."""
+def _bkind(top_open: bool = True, right_open: bool = False) -> np.ndarray:
+    """Boundary face kinds [side, k]: walls on the left and bottom; the top open or a
+    wall; the right side a wall or open (an outflow over its whole height)."""
     k = np.ones((4, max(NX, NY)), np.int64)
     if top_open:
         k[3, :] = 0
+    if right_open:
+        k[1, :] = 0
     return k
 
 
 def _probe_on_split(comm: MPI.Comm, field, probes: list[tuple[str, float, float]],
                     gravity: tuple[float, float] = (0.0, -G), top_open: bool = True,
-                    water_depth: float = HEIGHT) -> dict[str, float]:
+                    water_depth: float = HEIGHT, right_open: bool = False,
+                    light: tuple[float, float] | None = None) -> dict[str, float]:
     """probe_pressures on a synthetic cell field p(x, y) (Pa), the columns split evenly
     over the ranks of comm with 2 ghost cells (as gimp_par.domain.grid does)."""
     size, rank = comm.Get_size(), comm.Get_rank()
@@ -53,7 +57,8 @@ def _probe_on_split(comm: MPI.Comm, field, probes: list[tuple[str, float, float]
     state[:, :, S_P] = field(X, Y)
     state[:, :, S_MC] = np.where(Y < water_depth, RHO * H * H, 0.0)
     return probe_pressures(comm, probes, state, (gi0, 0), (i0, i1, 0, NY), H, NX, NY,
-                           bkind=_bkind(top_open), gravity=gravity, rho_floor=EPS * RHO)
+                           bkind=_bkind(top_open, right_open), gravity=gravity,
+                           rho_floor=EPS * RHO, light=light)
 
 
 def _hydrostatic(depth: float):
@@ -120,6 +125,25 @@ def test_probe_at_an_open_side_goes_to_zero(comm: MPI.Comm) -> None:
     lid = _probe_on_split(comm, exact, [("top", 0.05, HEIGHT)], top_open=False,
                           water_depth=0.07)
     assert lid["top"] == pytest.approx(100.0, rel=1e-9)
+
+
+def test_probe_at_an_open_side_below_the_top_reads_the_light_phase(comm: MPI.Comm) -> None:
+    """An open side below the open top holds the light phase's hydrostatic pressure
+    `eps rho g (top - y)` (docs/method.md section 4): a probe on it, or between it and
+    the last centre, reads that field exactly where the field is the light phase's;
+    without the light phase's reference it would read 0 on the side."""
+    hydro = _hydrostatic(0.07)
+    light = (EPS * RHO, G * HEIGHT)  # ref: the potential -g.x of the open top
+    probes = [("side", WIDTH, 0.09), ("quarter", WIDTH - H / 4, 0.085),
+              ("corner", WIDTH, HEIGHT)]
+    got = _probe_on_split(comm, hydro, probes, water_depth=0.07, right_open=True,
+                          light=light)
+    for name, x, y in probes:
+        want = float(hydro(np.array(x), np.array(y)))
+        assert got[name] == pytest.approx(want, rel=1e-12, abs=1e-12), name
+    assert got["side"] == pytest.approx(EPS * RHO * G * (HEIGHT - 0.09), rel=1e-12)
+    old = _probe_on_split(comm, hydro, probes[:1], water_depth=0.07, right_open=True)
+    assert old["side"] == 0.0
 
 
 def test_probe_reading_does_not_depend_on_the_split(comm: MPI.Comm) -> None:
