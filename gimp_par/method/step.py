@@ -298,17 +298,11 @@ class Stepper:
             allp = self.exchanger.exchange_ghosts(p, self.bin)
             t0 = T.add("ghosts", t0)
             n_all = allp["x"].size
-            radii = self.work("radii", 0)
             if self.porous is not None:
                 # eq. 7's V_b is the particle's share of the whole space, its fluid
-                # volume over the porosity there, and its radius spans as many of its
-                # spacings sqrt(V_b) as in clear water (docs/method.md, "Porous media")
+                # volume over the porosity there (docs/method.md, "Porous media")
                 allp["vol"] /= self.porous.particle_porosity(allp["x"], allp["y"],
                                                              self.half_width)
-                radii = self.work("radii", n_all)
-                np.sqrt(allp["vol"], out=radii)
-                radii *= ph.sph_radius / ph.spacing
-                np.minimum(radii, self.bin, out=radii)
             if self.clip_negative:
                 # eq. 7 repels only with positive pressure; negative pressure would attract
                 # particles (tensile instability), so it enters the SPH term as 0
@@ -330,10 +324,14 @@ class Stepper:
             ps, vs = self.work("ps", n_all), self.work("vs", n_all)
             sph.gather_by_bin(order, n_all, allp["x"], allp["y"], allp["p"], allp["vol"],
                               xs, ys, ps, vs)
-            rs = self.work("rs", 0)
-            if radii.size:
+            rs = self.work("rs", 0)  # empty: one radius for every particle
+            if self.porous is not None:
+                # each radius spans as many of the particle's own spacings sqrt(V_b) as
+                # in clear water (docs/method.md, "The SPH radius in a zone")
                 rs = self.work("rs", n_all)
-                rs[:] = radii[order[:n_all]]
+                np.sqrt(vs, out=rs)
+                rs *= ph.sph_radius / ph.spacing
+                np.minimum(rs, self.bin, out=rs)
             lx, ly = g.length
             min_dist = sph.sph_pressure_gradient(
                 xs,

@@ -136,8 +136,7 @@ def timeseries_row(sim: Simulation, wall_elapsed: float) -> dict[str, float | in
             comm, probes, state, g.origin, owned, g.h, g.nxc, g.nyc, bkind=g.boundary.kind,
             gravity=c.physics.gravity,
             rho_floor=c.method.air_density_ratio * c.fluid.density,
-            light=(None if sim.stepper.light_ref is None else
-                   (c.method.air_density_ratio * c.fluid.density, sim.stepper.light_ref)))
+            light=sim.solver.light[:2])  # (eps_rho, ref): the open faces' p_b
         row.update({f"p_{k}": v for k, v in vals.items()})
     lp.ksp_its_since_row = []
     return row

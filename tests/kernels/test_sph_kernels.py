@@ -345,16 +345,23 @@ def test_clustered_pair_is_repulsive():
     assert dmin == pytest.approx(d, rel=1e-12)
 
 
+def jittered_particles(rng: np.random.Generator, nx: int, ny: int):
+    """An nx x ny lattice jittered by up to 0.3 spacing, with random pressures (Pa) and
+    volumes (m^2)."""
+    x, y = lattice(nx, ny, S)
+    x += rng.uniform(-0.3, 0.3, x.size) * S
+    y += rng.uniform(-0.3, 0.3, y.size) * S
+    p = rng.uniform(1.0e3, 3.0e3, x.size)
+    vol = rng.uniform(0.8, 1.2, x.size) * S * S
+    return x, y, p, vol
+
+
 def test_mirrors_match_brute_force_and_dmin_ignores_mirrors():
     rng = np.random.default_rng(3)
     nx, ny = 9, 8
     lx, ly = nx * S, ny * S
-    x, y = lattice(nx, ny, S)
-    x += rng.uniform(-0.3, 0.3, x.size) * S
-    y += rng.uniform(-0.3, 0.3, y.size) * S
+    x, y, p, vol = jittered_particles(rng, nx, ny)
     x[0], y[0] = 0.02 * S, 0.01 * S  # hugging the corner: its own images are close
-    p = rng.uniform(1.0e3, 3.0e3, x.size)
-    vol = rng.uniform(0.8, 1.2, x.size) * S * S
     for walls in ([1, 1, 1, 1], [1, 0, 1, 0], [0, 1, 0, 1]):
         gx, gy, dmin = gradient(x, y, p, vol, R, walls, lx, ly, g=(1.5, -G))
         bx, by = brute_gradient(x, y, p, vol, R, walls, lx, ly, g=(1.5, -G))
@@ -371,11 +378,7 @@ def test_per_particle_radii_match_brute_force():
     rng = np.random.default_rng(5)
     nx, ny = 9, 8
     lx, ly = nx * S, ny * S
-    x, y = lattice(nx, ny, S)
-    x += rng.uniform(-0.3, 0.3, x.size) * S
-    y += rng.uniform(-0.3, 0.3, y.size) * S
-    p = rng.uniform(1.0e3, 3.0e3, x.size)
-    vol = rng.uniform(0.8, 1.2, x.size) * S * S
+    x, y, p, vol = jittered_particles(rng, nx, ny)
     radii = rng.uniform(0.7, 1.0, x.size) * R
     for walls in ([1, 1, 1, 1], [0, 1, 0, 1]):
         gx, gy, _ = gradient(x, y, p, vol, R, walls, lx, ly, g=(1.5, -G), radii=radii)
