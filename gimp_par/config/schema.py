@@ -273,6 +273,12 @@ def _default_fit_radius(values: dict[str, Any], source: str) -> float:
     return 2.0
 
 
+def _default_wall_beta_width(values: dict[str, Any], source: str) -> float:
+    # the paper raises beta near walls; "rate" has the SPH term meet the wall's push
+    # (docs/convergence.md measures both)
+    return 1.5 if values["method.scheme"] == "paper" else 0.0
+
+
 # the pressure band of an open tank under scheme "rate" (docs/method.md, "Pressure band"):
 # d = 4 changed the dam break's front and height by at most 0.05 points at a/h = 20, 40
 # and 80 and ran 1.4-2.5 times faster (docs/study_pressure_band_results.md)
@@ -504,7 +510,10 @@ SCHEMA: tuple[Table, ...] = (
             "each step keeps the FLIP fraction `alpha^(dt / t_c)`, `t_c = h / (U + "
             "sqrt(|g| h))` the step at CFL 1 (U the fastest particle); \"paper\" = once "
             "per step, `alpha` at any dt, as in the paper (more steps damp more: "
-            "docs/convergence.md). The pressure fit radius defaults differ too.",
+            "docs/convergence.md). The walls follow the same rule: under \"rate\" a wall "
+            "face removes the particles' wall-relative velocity at the rate "
+            "`min(1, dt / t_c)` per step, \"paper\" all of it at every step. The pressure "
+            "fit radius, wall_beta_width and pressure_band defaults differ too.",
             check=one_of("rate", "paper")),
         Key("alpha", FLOAT, 0.9, "FLIP fraction: `v_MPM = alpha v_FLIP + (1 - alpha) v_PIC`, "
             "per step at CFL 1 (scheme \"rate\") or per step (scheme \"paper\").",
@@ -526,8 +535,14 @@ SCHEMA: tuple[Table, ...] = (
         Key("air_density_ratio", FLOAT, 1e-3, "`rho_min / rho`: the density floor of faces "
             "that receive no particle mass (the light phase).",
             check=interval(0.0, 0.1, lo_open=True)),
-        Key("wall_beta_width", FLOAT, 1.5, "Width of the band near prescribed-velocity walls "
-            "over which `beta` ramps up to 1.", "cells", interval(0.0, 5.0)),
+        Key("wall_beta_width", FLOAT, Derived(
+            "0 (scheme \"rate\"); 1.5 (scheme \"paper\")", _default_wall_beta_width),
+            "Width of the band near prescribed-velocity walls over which `beta` ramps up "
+            "to 1 (the paper raises beta near walls). Under scheme \"rate\" the SPH term "
+            "meets the wall's push in eq. 8 instead (docs/method.md section 6), and the "
+            "ramp would leave the wall-normal velocity of the particles there without a "
+            "damper once the wall no longer takes it away at every step.",
+            "cells", interval(0.0, 5.0)),
         Key("sph_velocity_base", STR, "grid", "What the SPH velocity of eq. 8 starts "
             "from: \"grid\" = v_MPM + S(v* - v^{n+1}) - dt <grad p>/rho, the grid's "
             "velocity before its pressure push (eq. 8 then blends two pressure gradients); "

@@ -93,9 +93,14 @@ def face_velocities(
     jl1: int = -1,
     il0: int = 0,
     il1: int = -1,
+    wall_share: float = 1.0,
 ) -> None:
     """Face densities, velocities after P2G and intermediate velocities v* (local array),
     on the local nodes `[jl0, jl1) x [il0, il1)` (-1: to the end of the array).
+
+    A wall face's v^n is `v_wall + wall_share (P/m - v_wall)`: the share (in [0, 1]) of the
+    particles' wall-relative velocity there that this step's FLIP increment takes away
+    (1: all of it, the paper's per-step rule; docs/method.md section 2).
 
     acc: summed P2G fields (gny, gnx, 5); prev: last step's state (gny, gnx, 8), whose
     S_UNEW/S_VNEW keep the light phase's velocity (air memory); air_mass = rho_min h^2
@@ -130,7 +135,8 @@ def face_velocities(
                     wall = u_face_solid(i, j, obstacles)
                 faces[jl, il, FA_RHO_U] = (m + m_air) / h2
                 if wall:
-                    faces[jl, il, FA_UOLD] = mom / m if m > 0.0 else u_wall
+                    faces[jl, il, FA_UOLD] = (u_wall + wall_share * (mom / m - u_wall)
+                                               if m > 0.0 else u_wall)
                     faces[jl, il, FA_USTAR] = u_wall
                     faces[jl, il, FA_UW] = 1.0
                 else:
@@ -195,7 +201,8 @@ def face_velocities(
                     wall = v_face_solid(i, j, obstacles)
                 faces[jl, il, FA_RHO_V] = (m + m_air) / h2
                 if wall:
-                    faces[jl, il, FA_VOLD] = mom / m if m > 0.0 else v_wall
+                    faces[jl, il, FA_VOLD] = (v_wall + wall_share * (mom / m - v_wall)
+                                               if m > 0.0 else v_wall)
                     faces[jl, il, FA_VSTAR] = v_wall
                     faces[jl, il, FA_VW] = 1.0
                 else:
@@ -394,6 +401,49 @@ def assemble(
             )
             rhs[row] = -scale * div + shift
     return wrong
+
+
+@nb.njit(cache=True, error_model="numpy")
+def free_face_velocities(
+    faces: np.ndarray,
+    gi0: int,
+    gj0: int,
+    nxc: int,
+    nyc: int,
+    dt: float,
+    gx: float,
+    gy: float,
+    bnd: BoundaryArrays,
+    out: np.ndarray,
+) -> None:
+    """The faces' velocity before the pressure push (m/s), out[..., 0] on u faces and
+    out[..., 1] on v faces: v* where v* is free, and on a face that prescribes its
+    velocity (wall, inflow, obstacle) its own `v^n + dt g` instead of the prescribed
+    value, whose difference is the wall's push. The SPH velocity of eq. 8 starts from it
+    under scheme "rate" (docs/method.md section 6), so that eq. 8 blends the wall's push
+    with the SPH term's like any other pressure impulse."""
+    bkind, obstacles = bnd.kind, bnd.obstacles
+    has_obstacles = obstacles.shape[0] > 0
+    gny, gnx = faces.shape[0], faces.shape[1]
+    for jl in range(gny):
+        j = gj0 + jl
+        for il in range(gnx):
+            i = gi0 + il
+            # prescribed faces (rule above the kernels; inline on purpose)
+            wall = False
+            if i <= nxc and j < nyc:
+                wall = ((i == 0 and bkind[0, j] == PRESCRIBED)
+                        or (i == nxc and bkind[1, j] == PRESCRIBED)
+                        or (has_obstacles and u_face_solid(i, j, obstacles)))
+            out[jl, il, 0] = (faces[jl, il, FA_UOLD] + dt * gx if wall
+                              else faces[jl, il, FA_USTAR])
+            wall = False
+            if i < nxc and j <= nyc:
+                wall = ((j == 0 and bkind[2, i] == PRESCRIBED)
+                        or (j == nyc and bkind[3, i] == PRESCRIBED)
+                        or (has_obstacles and v_face_solid(i, j, obstacles)))
+            out[jl, il, 1] = (faces[jl, il, FA_VOLD] + dt * gy if wall
+                              else faces[jl, il, FA_VSTAR])
 
 
 @nb.njit(cache=True, error_model="numpy")

@@ -248,9 +248,12 @@ class PressureSolver:
         gravity: tuple[float, float],
         air_mass: float,
         nu: float,
+        wall_share: float = 1.0,
     ) -> np.ndarray:
         """Face densities and velocities v^n, v* on the local ghosted region (with a band:
-        between builds, only on the faces of its active box)."""
+        between builds, only on the faces of its active box). `wall_share`: the share of
+        the particles' wall-relative velocity a wall face's v^n carries
+        (kernels.poisson.face_velocities)."""
         g = self.grid
         gi0, gj0 = g.origin
         gn = g.ghost_nodes
@@ -274,6 +277,7 @@ class PressureSolver:
             nodes.j1 - gj0,
             nodes.i0 - gi0,
             nodes.i1 - gi0,
+            wall_share,
         )
         if self.porous is not None:
             porous.porous_faces(acc, prev, self.faces, self.porous.nodes, gi0, gj0, g.nxc,

@@ -144,6 +144,21 @@ class Stepper:
         g.reverse_scatter_add()
         return g.local_view(g.p2g_local, N_P2G_FIELDS), int(bad)
 
+    def free_velocities(self, kick: float) -> np.ndarray:
+        """The faces' velocity before the pressure push (m/s; kick in s) into a reusable
+        (gny, gnx, 2) array: v*, and v^n + kick g on the faces that prescribe theirs
+        (kernels.poisson.free_face_velocities)."""
+        g, faces = self.grid, self.solver.faces
+        out = self._work.get("free_faces")
+        if out is None or out.shape[:2] != faces.shape[:2]:
+            out = np.zeros(faces.shape[:2] + (2,))
+            self._work["free_faces"] = out
+        gi0, gj0 = g.origin
+        poisson.free_face_velocities(faces, gi0, gj0, g.nxc, g.nyc, kick,
+                                     self.phys.gravity[0], self.phys.gravity[1],
+                                     g.boundary, out)
+        return out
+
     def grid_to_particles(
         self, fields: np.ndarray, alpha: float, out_u: np.ndarray, out_v: np.ndarray
     ) -> int:
@@ -226,14 +241,17 @@ class Stepper:
             p.p[:] -= comm.allreduce(local_min, op=MPI.MIN)
 
     def step(self, dt: float, want_min_distance: bool = True,
-             flip_fraction: float | None = None, kick: float | None = None) -> StepResult:
+             flip_fraction: float | None = None, kick: float | None = None,
+             wall_share: float = 1.0) -> StepResult:
         """Move the particles by dt (s). Collective. The smallest particle distance (a
         diagnostic of the time series) costs a scalar pass over the neighbours: only if
         wanted. `flip_fraction`: the FLIP fraction of eq. 4 for this step
         (flip_fraction()); None = physics.alpha, the paper's per-step value. `kick` (s):
         the time over which the forces change the velocities (the grid step, eq. 8);
         None = dt. The leapfrog of scheme "rate" gives (dt_prev + dt) / 2, half a step
-        at the start (docs/method.md section 7)."""
+        at the start (docs/method.md section 7). `wall_share`: the share of the
+        particles' wall-relative velocity this step's FLIP increment removes at a wall
+        face (wall_share(); 1 = the paper's per-step rule)."""
         g, p, ph, T = self.grid, self.parts, self.phys, self.timers
         alpha = ph.alpha if flip_fraction is None else flip_fraction
         dt_move = dt
@@ -251,6 +269,7 @@ class Stepper:
             ph.gravity,
             self.air_mass,
             ph.nu if ph.has_viscosity else 0.0,
+            wall_share,
         )
         self.solver.assemble(dt)
         t0 = T.add("assembly", t0)
@@ -274,9 +293,16 @@ class Stepper:
             # move's midpoint correction starts ("rate")
             pic_u, pic_v = self.work("pic_u0", n), self.work("pic_v0", n)
             fu, fv = ((poisson.FA_USTAR, poisson.FA_VSTAR) if grid_base else (-1, -1))
+            before_push = self.solver.faces
+            if grid_base and ph.scheme != "paper":
+                # at a wall face the velocity before the push is its own v^n + dt g, not
+                # the prescribed value: eq. 8 then blends the wall's push with the SPH
+                # term's mirror force as it blends the pressure's (docs/method.md sec. 6)
+                before_push = self.free_velocities(dt)
+                fu, fv = 0, 1
             bad += gimp.g2p_with_pic(
                 p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, state,
-                alpha, u_mpm, v_mpm, self.solver.faces, fu, fv, du, dv, pic_u, pic_v)
+                alpha, u_mpm, v_mpm, before_push, fu, fv, du, dv, pic_u, pic_v)
         else:
             bad += self.grid_to_particles(state, alpha, u_mpm, v_mpm)
         t0 = T.add("g2p", t0)
@@ -439,6 +465,19 @@ def flip_fraction(scheme: str, alpha: float, dt: float, crossing_time: float) ->
     if not math.isfinite(crossing_time):
         return 1.0
     return alpha ** (dt / crossing_time)
+
+
+def wall_share(scheme: str, dt: float, crossing_time: float) -> float:
+    """The share of the particles' wall-relative velocity that one step of dt (s) removes
+    at a wall face (docs/method.md section 2). "paper": 1, all of it at every step, so
+    more steps remove more. "rate": min(1, dt / crossing_time), the same removal per
+    second at any dt (`crossing_time` (s): the step at CFL 1, as in flip_fraction).
+    """
+    if scheme == "paper":
+        return 1.0
+    if not math.isfinite(crossing_time):
+        return 0.0  # nothing moves and no gravity: as flip_fraction's pure FLIP
+    return min(1.0, dt / crossing_time) if crossing_time > 0.0 else 1.0
 
 
 def sph_stiffness(radius: float, spacing: float, rho0: float, beta: float) -> float:

@@ -50,6 +50,7 @@ from gimp_par.method.step import (
     flip_fraction,
     light_phase_reference,
     sph_stiffness,
+    wall_share,
 )
 from gimp_par.run.handlers import Checkpoints, Progress, Snapshots, TimeSeries, log
 from gimp_par.run.health import HEALTH_SLOTS, HealthSlot
@@ -545,9 +546,10 @@ class Simulation:
         (docs/method.md section 7)."""
         lp, ph = self.loop, self.physics
         kick = dt if ph.scheme == "paper" else 0.5 * (lp.last_dt + dt)
-        alpha = flip_fraction(ph.scheme, ph.alpha, kick, self.crossing_time())
+        t_c = self.crossing_time()
         res = self.stepper.step(dt, want_min_distance=want_min_distance,
-                                flip_fraction=alpha, kick=kick)
+                                flip_fraction=flip_fraction(ph.scheme, ph.alpha, kick, t_c),
+                                kick=kick, wall_share=wall_share(ph.scheme, kick, t_c))
         lp.last_dt = dt
         return res
 

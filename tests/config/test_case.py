@@ -127,13 +127,15 @@ def test_defaults():
     assert c.particles.spacing == 0.01 and c.particles.per_cell == 1
     assert c.fluid.density == 1000.0 and c.fluid.blocks[0].u == 0.0
     assert c.physics.gravity == (0.0, -9.8)
-    # an open tank under scheme "rate": the pressure band of 4 cells by default
-    assert c.method == c.method.__class__("rate", 0.9, 0.1, 2.7, 2.0, 1e-3, 1.5,
+    # an open tank under scheme "rate": the pressure band of 4 cells by default, no beta
+    # ramp at walls
+    assert c.method == c.method.__class__("rate", 0.9, 0.1, 2.7, 2.0, 1e-3, 0.0,
                                           pressure_band=4)
     closed = parse_case(MINIMAL, "<closed>", ["tank.walls.top=free-slip"])
     assert closed.method.pressure_band == 0
     paper = parse_case(MINIMAL, "<paper>", ["method.scheme=paper"])
     assert paper.method.pressure_band == 0
+    assert paper.method.wall_beta_width == 1.5  # the paper raises beta near walls
     assert c.time.dt_max == math.inf and c.time.dt_min == 1e-9
     assert c.output.interval == 0.5 / 20
     assert c.output.timeseries_interval == 0.5 / 200

@@ -16,7 +16,7 @@ from mpi4py import MPI
 
 from gimp_par.config.case import load_case
 from gimp_par.errors import SimulationError
-from gimp_par.method.step import flip_fraction
+from gimp_par.method.step import flip_fraction, wall_share
 from gimp_par.run import simulation as simulation_module
 from gimp_par.run.simulation import Simulation
 
@@ -39,31 +39,53 @@ def test_flip_fraction_is_a_rate_per_unit_time() -> None:
     assert flip_fraction("rate", 1.0, 1e-3, tc) == 1.0
 
 
+def test_wall_share_is_a_rate_per_unit_time() -> None:
+    """A wall face removes the share min(1, dt / t_c) of the particles' wall-relative
+    velocity per step under "rate" (n steps of dt/n remove about what one step of dt
+    does, to first order), all of it at every step under "paper"."""
+    tc = 2e-3
+    assert wall_share("rate", 1e-4, tc) == pytest.approx(0.05, rel=1e-12)
+    assert 1.0 - (1.0 - wall_share("rate", 1e-5, tc)) ** 10 == pytest.approx(
+        wall_share("rate", 1e-4, tc), rel=0.03)
+    assert wall_share("rate", 5e-3, tc) == 1.0
+    assert wall_share("paper", 1e-5, tc) == 1.0
+    assert wall_share("rate", 1e-3, math.inf) == 0.0  # nothing moves, no gravity
+
+
 def _run(comm: MPI.Comm, base: list[str], overrides: list[str]) -> list[dict]:
     sim, rows = run_case(comm, "cases/dam_break_cfl.toml", [*base, *overrides])
     sim.destroy()
     return rows
 
 
-def _front(rows: list[dict]) -> np.ndarray:
-    """Surge front (m) at t = 0.02, 0.04, ..., 0.28 s (before it reaches the far wall)."""
+def _sampled(rows: list[dict], key: str) -> np.ndarray:
+    """Surge front or residual height (m) at t = 0.02, 0.04, ..., 0.28 s (before the
+    front reaches the far wall)."""
     t = np.array([r["time"] for r in rows])
-    return np.interp(np.arange(0.02, 0.281, 0.02), t, [r["front"] for r in rows])
+    return np.interp(np.arange(0.02, 0.281, 0.02), t, [r[key] for r in rows])
 
 
 @pytest.mark.parametrize("scheme", ["rate", "paper"])
-def test_smaller_step_does_not_change_the_front(comm: MPI.Comm, scheme: str) -> None:
+def test_smaller_step_does_not_change_the_front_or_height(comm: MPI.Comm, scheme: str
+                                                          ) -> None:
     """a/h = 10 dam break to t = 0.3 s at CFL 1 and CFL 0.2: with the default scheme the
-    fronts agree to 0.5% on average (measured 0.10%); with the paper's per-step blend the
-    smaller step damps more and they part by more than 1% (measured 2.0%), so the bound
-    on "rate" fails for "paper"."""
-    runs = [_front(_run(comm, COARSE_DAM, [f"time.cfl={c}", f"method.scheme={scheme}"]))
+    fronts agree to 0.5% on average (measured 0.10%) and the residual heights to 1%
+    (measured 0.31%; 2.29% while the wall faces removed the particles' wall-relative
+    velocity in full at every step, docs/method.md section 2); with the paper's per-step
+    blend the smaller step damps more and the fronts part by more than 1% (measured
+    2.0%), so the bound on "rate" fails for "paper"."""
+    runs = [_run(comm, COARSE_DAM, [f"time.cfl={c}", f"method.scheme={scheme}"])
             for c in (1, 0.2)]
-    diff = float(np.mean(np.abs(runs[0] - runs[1]) / runs[1]))
+
+    def diff(key: str) -> float:
+        a, b = (_sampled(r, key) for r in runs)
+        return float(np.mean(np.abs(a - b) / b))
+
     if scheme == "rate":
-        assert diff <= 0.005, diff
+        assert diff("front") <= 0.005, diff("front")
+        assert diff("height") <= 0.01, diff("height")
     else:
-        assert diff >= 0.01, diff
+        assert diff("front") >= 0.01, diff("front")
 
 
 DAM_20 = ["grid.cell_size=0.0073", "particles.spacing=0.0073", "time.end=0.37",

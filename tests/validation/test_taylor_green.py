@@ -67,6 +67,29 @@ def test_viscous_decay_of_a_slow_vortex(comm: MPI.Comm) -> None:
     assert err <= SLOW_TOLERANCE
 
 
+# The inviscid vortex at 32 x 32 cells to t = 0.1 s, the default blends, at two fixed
+# steps 4 times apart (42 and 164 steps)
+INVISCID_32 = ["grid.cell_size=0.03125", "fluid.viscosity=0", "time.end=0.1",
+               "output.interval=0", "output.timeseries_interval=0.01"]
+
+
+def test_scheme_loss_does_not_grow_as_the_step_shrinks(comm: MPI.Comm) -> None:
+    """The energy the scheme itself loses does not depend on dt: at dt = 2.4e-3 and
+    6.1e-4 s the inviscid vortex loses 3.22 and 3.09 J of 250 (measured, 1 rank). When
+    the wall faces removed the particles' wall-relative velocity in full at every step
+    (the paper's rule, before scheme "rate" made it a rate) it lost 4.90 and 6.39 J: 30%
+    more at the smaller step, which this bound (10%) refuses (docs/convergence.md)."""
+    lost = []
+    for dt in (2.4e-3, 6.1e-4):
+        sim, rows = run_case(comm, "cases/taylor_green.toml",
+                             [*INVISCID_32, f"time.dt_max={dt}"])
+        sim.destroy()
+        ke = series(rows)["kinetic_energy"]
+        assert ke[0] == pytest.approx(250.0, rel=1e-2)
+        lost.append(float(ke[0] - ke[-1]))
+    assert 0.0 < lost[1] <= 1.10 * lost[0], lost
+
+
 def test_check_refuses_a_tank_that_is_not_filled() -> None:
     case = load_case(ROOT / "cases/taylor_green.toml", ["fluid.blocks[0].x=[0.0, 0.5]"])
     ts = {"time": np.linspace(0, 1, 6), "kinetic_energy": np.ones(6)}
