@@ -94,8 +94,8 @@ def test_dam_break_matches_the_paper():
 
 def test_dam_break_cfl_differs_only_in_the_step():
     """The same scene and method parameters; the step, and the scheme with its derived
-    pressure fit radius and band ("paper" for the paper's case, the default "rate" for
-    CFL)."""
+    pressure fit radius, band and wall beta ramp ("paper" for the paper's case, the
+    default "rate" for CFL)."""
     a = load_case(CASES / "dam_break.toml")
     b = load_case(CASES / "dam_break_cfl.toml")
     assert b.time.dt is None and b.time.cfl == 0.5 and b.time.dt_max == math.inf
@@ -103,8 +103,9 @@ def test_dam_break_cfl_differs_only_in_the_step():
     assert (a.method.scheme, b.method.scheme) == ("paper", "rate")
     assert (a.method.pressure_fit_radius, b.method.pressure_fit_radius) == (2.7, 2.0)
     assert (a.method.pressure_band, b.method.pressure_band) == (0, 4)
+    assert (a.method.wall_beta_width, b.method.wall_beta_width) == (1.5, 0.0)
     assert dataclasses.replace(a.method, scheme="rate", pressure_fit_radius=2.0,
-                               pressure_band=4) == b.method
+                               pressure_band=4, wall_beta_width=0.0) == b.method
     same = ("tank", "grid", "particles", "fluid", "physics", "output", "probes",
             "pressure")
     for field in same:

@@ -69,9 +69,10 @@ def _sampled(rows: list[dict], key: str) -> np.ndarray:
 def test_smaller_step_does_not_change_the_front_or_height(comm: MPI.Comm, scheme: str
                                                           ) -> None:
     """a/h = 10 dam break to t = 0.3 s at CFL 1 and CFL 0.2: with the default scheme the
-    fronts agree to 0.5% on average (measured 0.10%) and the residual heights to 1%
-    (measured 0.31%; 2.29% while the wall faces removed the particles' wall-relative
-    velocity in full at every step, docs/method.md section 2); with the paper's per-step
+    fronts agree to 0.5% on average (measured 0.12%) and the residual heights to 1%
+    (measured 0.71%; 2.29% while the wall faces removed the particles' wall-relative
+    velocity in full at every step and beta ramped to 1 near them, docs/method.md
+    sections 2 and 6); with the paper's per-step
     blend the smaller step damps more and the fronts part by more than 1% (measured
     2.0%), so the bound on "rate" fails for "paper"."""
     runs = [_run(comm, COARSE_DAM, [f"time.cfl={c}", f"method.scheme={scheme}"])
@@ -174,5 +175,7 @@ def test_still_water_needs_the_fit_radius_in_cells(comm: MPI.Comm) -> None:
 
 
 # m/s: 0.07% of sqrt(g H) = 1.4 m/s; measured after 0.3 s: 9.9e-5 (1 x 1), 1.7e-4 (2 x 2),
-# 3.5e-4 (3 x 3), 4.0e-4 m/s (4 x 4)
+# 3.4e-4 (3 x 3), 3.9e-4 m/s (4 x 4). With the wall faces' prescribed velocity as the SPH
+# velocity's base (not their own v^n + dt g, docs/method.md section 6) the bottom row at
+# 2 x 2 and 4 x 4 bounced: 1.2e-3 and 1.5e-3 m/s
 STILL_BOUND = 1e-3

@@ -45,8 +45,8 @@ def test_wavy_block_seeds_the_particles_the_case_counts(comm: MPI.Comm) -> None:
 @pytest.mark.serial_only
 def test_standing_wave_period_against_linear_theory(comm: MPI.Comm) -> None:
     """20 and 40 cells of depth: within 5% and 3% of T = 2 pi / sqrt(g k tanh(k d)), and
-    the error falls with h (measured: 3.1%, 2.1%; about first order in h, 0.67% at 160
-    cells, docs/validation.md)."""
+    the error falls with h (measured: 1.89%, 1.79%; 0.60% at 80 cells, docs/validation.md;
+    3.1% and 2.1% with the paper's beta ramp at the side walls)."""
     errors = {}
     for h in (0.005, 0.0025):
         sim, rows = run_case(comm, "cases/standing_wave.toml", [f"grid.cell_size={h}"])
