@@ -287,6 +287,18 @@ def _dwdr_over_r(rr, inv_hs, r2floor):
 
 
 @numba.njit(**_VECTOR, inline="always")
+def _pair_term(pre, rr, inv_hs, r2floor, variable, ra, rb):
+    """pre x _dwdr_over_r of one pair at squared distance rr (m^2): with one radius for
+    all (not variable) the kernel's constant is left to the caller; with per-particle
+    radii ra, rb (m) the pair takes the mean radius and carries its own constant
+    sigma / hs^3."""
+    if variable:
+        ihs = 6.0 / (ra + rb)
+        return pre * (QUINTIC_SIGMA * ihs * ihs * ihs) * _dwdr_over_r(rr, ihs, r2floor)
+    return pre * _dwdr_over_r(rr, inv_hs, r2floor)
+
+
+@numba.njit(**_VECTOR, inline="always")
 def _row_image(xa, ya, pa, ra, lo, hi, xs, ys, ps, vs, rs, inv_hs, r2floor, mx, cx, my, cy,
                rho0, gx, gy):
     """sum_b (p_a + p_b') D(q_b') V_b (x_a - x_b') / r_b' over the images
@@ -303,12 +315,9 @@ def _row_image(xa, ya, pa, ra, lo, hi, xs, ys, ps, vs, rs, inv_hs, r2floor, mx, 
         dx = xa - xb
         dy = ya - yb
         pb = ps[m] + rho0 * (gx * (xb - xs[m]) + gy * (yb - ys[m]))
-        if variable:
-            ihs = 6.0 / (ra + rs[m])
-            f = ((pa + pb) * vs[m] * (QUINTIC_SIGMA * ihs * ihs * ihs)
-                 * _dwdr_over_r(dx * dx + dy * dy, ihs, r2floor))
-        else:
-            f = (pa + pb) * vs[m] * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+        rb = rs[m] if variable else ra
+        f = _pair_term((pa + pb) * vs[m], dx * dx + dy * dy, inv_hs, r2floor, variable,
+                       ra, rb)
         sx += f * dx
         sy += f * dy
     return sx, sy
@@ -418,12 +427,9 @@ def sph_pressure_gradient(xs, ys, ps, vs, rs, order, n_own, n_all, radius, cell,
             for m in range(lo, hi):
                 dx = xa - xs[m]
                 dy = ya - ys[m]
-                if variable:
-                    ihs = 6.0 / (ra + rs[m])
-                    d = ((pa + ps[m]) * (QUINTIC_SIGMA * ihs * ihs * ihs)
-                         * _dwdr_over_r(dx * dx + dy * dy, ihs, r2floor))
-                else:
-                    d = (pa + ps[m]) * _dwdr_over_r(dx * dx + dy * dy, inv_hs, r2floor)
+                rb = rs[m] if variable else ra
+                d = _pair_term(pa + ps[m], dx * dx + dy * dy, inv_hs, r2floor, variable,
+                               ra, rb)
                 fb = d * vs[m]
                 sx += fb * dx
                 sy += fb * dy
