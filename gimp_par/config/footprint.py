@@ -6,7 +6,7 @@ BYTES_PER_CELL (BYTES_PER_POROUS_CELL more with porous zones), the particles (an
 share) at BYTES_PER_PARTICLE, and with the direct solver on the whole tank its replicated
 factor (`direct_solve_bytes`). The per-cell and per-particle figures are the measured
 peak memory of the dam break under CG + GAMG (docs/performance.md, "Memory per
-particle": 0.88 KiB per local cell, 228 bytes per particle); they include the scratch
+particle": 0.88 KiB per local cell, 228 + 33 bytes per particle); they include the scratch
 arrays of a step but not the process's imports. Pure Python, no MPI.
 """
 
@@ -20,7 +20,10 @@ from gimp_par.config.pressure_solvers import AUTO, solver_kind
 
 MIB = 1024 * 1024
 BYTES_PER_CELL = 900
-BYTES_PER_PARTICLE = 228
+# 228 measured before the particles carried their velocity gradient for the affine P2G
+# (4 float64 fields); they add 33 bytes, measured by the same difference (a/h = 160,
+# 2 x 2 and 4 x 4 per cell, 3 steps, 1 rank: 315 -> 348 bytes per particle)
+BYTES_PER_PARTICLE = 261
 # a case with porous zones holds 9 more float64 grid fields per node (the porosity and the
 # resistance coefficients over the grid; not measured: counted)
 BYTES_PER_POROUS_CELL = 9 * 8

@@ -274,7 +274,8 @@ class Method:
 
     `scheme`: "rate" (the default: the FLIP/PIC blend acts at a rate per unit time, so
     the answer does not depend on dt) or "paper" (alpha once per step, as the paper);
-    `pressure_fit_radius`: the least-squares particle pressure's radius (cells).
+    `pressure_fit_radius`: the least-squares particle pressure's radius (cells);
+    `affine_p2g`: P2G of u_p + C_p (x_I - x_p) (the "rate" default).
     """
 
     scheme: str
@@ -286,6 +287,7 @@ class Method:
     wall_beta_width: float
     sph_velocity_base: str = "grid"
     pressure_band: int = 0
+    affine_p2g: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -28,16 +28,17 @@ class Preset:
 
 
 # Chosen by the dam-break study (docs/study.md, the per-step scheme); measured again on the
-# default scheme "rate" (docs/convergence.md, docs/study.md "Presets"): 0.4 s of the Martin
-# & Moyce dam break on 1 rank with a pressure band of 4; errors against Martin & Moyce
+# default scheme "rate" with its affine P2G (docs/convergence.md, docs/study.md "Presets",
+# 2026-12-18): 0.4 s of the Martin & Moyce dam break on 1 rank with a pressure band of 4;
+# errors against Martin & Moyce
 # (front with the +0.175 gate-lag shift; residual height for tau <= 2 and tau <= 3) and
 # against the a/h = 160 run (front / height).
 PRESETS: dict[str, Preset] = {
-    "fast": Preset(20, 1.0, 0.05, 0.9, 0.1, "2.3 s wall; front 2.8%, height 1.6% / 5.7%; "
-                   "vs a/h 160: 2.0% / 4.8%"),
-    "balanced": Preset(40, 1.0, 0.05, 0.9, 0.1, "8.4 s wall; front 4.0%, height 1.3% / 3.4%; "
-                       "vs a/h 160: 0.9% / 2.2%"),
-    "accurate": Preset(80, 0.5, 0.05, 0.9, 0.1, "119 s wall; front 4.6%, height 1.4% / 2.4%; "
-                       "vs a/h 160: 0.3% / 0.8%"),
+    "fast": Preset(20, 1.0, 0.05, 0.9, 0.1, "1.0 s wall; front 3.2%, height 1.4% / 3.8%; "
+                   "vs a/h 160: 1.8% / 3.3%"),
+    "balanced": Preset(40, 1.0, 0.05, 0.9, 0.1, "4.0 s wall; front 4.0%, height 1.3% / 2.7%; "
+                       "vs a/h 160: 0.9% / 1.7%"),
+    "accurate": Preset(80, 0.5, 0.05, 0.9, 0.1, "52 s wall; front 4.6%, height 1.4% / 2.1%; "
+                       "vs a/h 160: 0.3% / 0.6%"),
 }
 

@@ -279,6 +279,12 @@ def _default_wall_beta_width(values: dict[str, Any], source: str) -> float:
     return 1.5 if values["method.scheme"] == "paper" else 0.0
 
 
+def _default_affine_p2g(values: dict[str, Any], source: str) -> bool:
+    # the paper's P2G is the particle's constant velocity; "rate" extends it affinely
+    # (docs/method.md section 1, docs/validation.md "Taylor-Green vortex")
+    return values["method.scheme"] != "paper"
+
+
 # the pressure band of an open tank under scheme "rate" (docs/method.md, "Pressure band"):
 # d = 4 changed the dam break's front and height by at most 0.05 points at a/h = 20, 40
 # and 80 and ran 1.4-2.5 times faster (docs/study_pressure_band_results.md)
@@ -513,7 +519,7 @@ SCHEMA: tuple[Table, ...] = (
             "docs/convergence.md). The walls follow the same rule: under \"rate\" a wall "
             "face removes the particles' wall-relative velocity at the rate "
             "`min(1, dt / t_c)` per step, \"paper\" all of it at every step. The pressure "
-            "fit radius, wall_beta_width and pressure_band defaults differ too.",
+            "fit radius, wall_beta_width, pressure_band and affine_p2g defaults differ too.",
             check=one_of("rate", "paper")),
         Key("alpha", FLOAT, 0.9, "FLIP fraction: `v_MPM = alpha v_FLIP + (1 - alpha) v_PIC`, "
             "per step at CFL 1 (scheme \"rate\") or per step (scheme \"paper\").",
@@ -543,6 +549,15 @@ SCHEMA: tuple[Table, ...] = (
             "ramp would leave the wall-normal velocity of the particles there without a "
             "damper once the wall no longer takes it away at every step.",
             "cells", interval(0.0, 5.0)),
+        Key("affine_p2g", BOOL, Derived(
+            "true (scheme \"rate\"); false (scheme \"paper\")", _default_affine_p2g),
+            "P2G of each particle's velocity extended to the grid point by its velocity "
+            "gradient, `u_p + C_p (x_I - x_p)`, C_p the least-squares gradient of the "
+            "projected grid velocity over the points G2P reads (the affine P2G of APIC; "
+            "FLIP's increments are kept). A linear field then reaches the grid exactly "
+            "however the particles lie; with the paper's constant P2G, the disorder of the "
+            "particles reads as grid-scale noise that the viscous term damps "
+            "(docs/method.md section 1)."),
         Key("sph_velocity_base", STR, "grid", "What the SPH velocity of eq. 8 starts "
             "from: \"grid\" = v_MPM + S(v* - v^{n+1}) - dt <grad p>/rho, the grid's "
             "velocity before its pressure push (eq. 8 then blends two pressure gradients); "

@@ -20,7 +20,9 @@ from gimp_par.domain.grid import Grid
 from gimp_par.kernels.motion import compact, pack_near_box, particle_owners
 from gimp_par.kernels.porous import particle_porosity
 
-FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol")
+# cux, cuy, cvx, cvy: the velocity gradient (du/dx, du/dy, dv/dx, dv/dy; 1/s) that the
+# affine P2G extends each particle's velocity by (method.affine_p2g; 0 when it is off)
+FLOAT_FIELDS = ("x", "y", "u", "v", "p", "mass", "vol", "cux", "cuy", "cvx", "cvy")
 INT_FIELDS = ("gid", "mat")
 GHOST_FIELDS = ("x", "y", "p", "vol")
 _TAG_COUNT, _TAG_FLOAT, _TAG_INT = 11, 12, 13

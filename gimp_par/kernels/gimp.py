@@ -228,6 +228,153 @@ def p2g(x, y, u, v, mass, n, h, l, gi0, gj0, nxc, nyc, acc):
     return bad
 
 
+@_jit_inline
+def _scatter2x2_affine(acc, fa, fb, m, vel, cx, cy, xp, yp, xoff, yoff, h, i0, j0,
+                       wx0, wx1, wy0, wy1, imax, jmax, gi0, gj0, gnx, gny):
+    """Add m w to acc[..., fa] and m w (vel + cx (x_I - xp) + cy (y_I - yp)) to
+    acc[..., fb] on the 2 x 2 points from (i0, j0); point (i, j) at ((i + xoff) h,
+    (j + yoff) h). Valid global range as _scatter2x2; returns the skipped count."""
+    bad = 0
+    for b in range(2):
+        j = j0 + b
+        wy = wy0 if b == 0 else wy1
+        if wy == 0.0 or j < 0 or j > jmax:
+            continue
+        jl = j - gj0
+        dy = (j + yoff) * h - yp
+        for a in range(2):
+            i = i0 + a
+            wx = wx0 if a == 0 else wx1
+            if wx == 0.0 or i < 0 or i > imax:
+                continue
+            il = i - gi0
+            if il < 0 or il >= gnx or jl < 0 or jl >= gny:
+                bad += 1
+                continue
+            w = wx * wy
+            acc[jl, il, fa] += m * w
+            acc[jl, il, fb] += m * (vel + cx * ((i + xoff) * h - xp) + cy * dy) * w
+    return bad
+
+
+@_jit
+def p2g_affine(x, y, u, v, mass, cux, cuy, cvx, cvy, n, h, l, gi0, gj0, nxc, nyc, acc):
+    """p2g with each particle's velocity extended affinely to the grid point,
+    u_p + C_u . (x_I - x_p) (cux = du/dx, cuy = du/dy, 1/s; likewise v): a linear field
+    reaches the grid exactly however the particles lie (docs/method.md section 1)."""
+    gny = acc.shape[0]
+    gnx = acc.shape[1]
+    inv_h = 1.0 / h
+    rr = 2.0 * l * inv_h
+    bad = 0
+    for p in range(n):
+        qx = x[p] * inv_h
+        qy = y[p] * inv_h
+        m = mass[p]
+        ia, ax0, ax1 = _sstar_pair(qx, 0.0, rr)
+        ib, bx0, bx1 = _sstar_pair(qx, 0.5, rr)
+        ja, ay0, ay1 = _sstar_pair(qy, 0.0, rr)
+        jb, by0, by1 = _sstar_pair(qy, 0.5, rr)
+        bad += _scatter2x2_affine(acc, F_MU, F_PU, m, u[p], cux[p], cuy[p], x[p], y[p],
+                                  0.0, 0.5, h, ia, jb, ax0, ax1, by0, by1, nxc, nyc - 1,
+                                  gi0, gj0, gnx, gny)
+        bad += _scatter2x2_affine(acc, F_MV, F_PV, m, v[p], cvx[p], cvy[p], x[p], y[p],
+                                  0.5, 0.0, h, ib, ja, bx0, bx1, ay0, ay1, nxc - 1, nyc,
+                                  gi0, gj0, gnx, gny)
+        bad += _scatter2x2(acc, F_MC, m, F_MC, 0.0, False, ib, jb, bx0, bx1, by0, by1,
+                           nxc - 1, nyc - 1, gi0, gj0, gnx, gny)
+    return bad
+
+
+@_jit_inline
+def _fit3x3(state, fnew, fw, i0, j0, sx, sy, xoff, yoff, h, xp, yp, imax, jmax, gi0,
+            gj0, gnx, gny):
+    """The weighted least-squares gradient (1/s) of state[..., fnew] over the 3 x 3 points
+    around (i0, j0) with weights sx sy flag: (gx, gy), 0 in a direction the included
+    points do not span."""
+    sw = 0.0
+    sx1 = 0.0
+    sy1 = 0.0
+    sv = 0.0
+    sxx = 0.0
+    sxy = 0.0
+    syy = 0.0
+    sxv = 0.0
+    syv = 0.0
+    for b in range(3):
+        j = j0 - 1 + b
+        wy = sy[b]
+        if wy == 0.0 or j < 0 or j > jmax:
+            continue
+        jl = j - gj0
+        if jl < 0 or jl >= gny:
+            continue
+        dy = (j + yoff) * h - yp
+        for a in range(3):
+            i = i0 - 1 + a
+            wx = sx[a]
+            if wx == 0.0 or i < 0 or i > imax:
+                continue
+            il = i - gi0
+            if il < 0 or il >= gnx:
+                continue
+            w = wx * wy * state[jl, il, fw]
+            if w == 0.0:
+                continue
+            dx = (i + xoff) * h - xp
+            val = state[jl, il, fnew]
+            sw += w
+            sx1 += w * dx
+            sy1 += w * dy
+            sv += w * val
+            sxx += w * dx * dx
+            sxy += w * dx * dy
+            syy += w * dy * dy
+            sxv += w * dx * val
+            syv += w * dy * val
+    if sw <= 0.0:
+        return 0.0, 0.0
+    mx = sx1 / sw
+    my = sy1 / sw
+    mv = sv / sw
+    cxx = sxx / sw - mx * mx
+    cxy = sxy / sw - mx * my
+    cyy = syy / sw - my * my
+    cxv = sxv / sw - mx * mv
+    cyv = syv / sw - my * mv
+    eps = 1e-6 * h * h
+    det = cxx * cyy - cxy * cxy
+    if cxx > eps and cyy > eps and det > eps * (cxx + cyy):
+        return (cyy * cxv - cxy * cyv) / det, (cxx * cyv - cxy * cxv) / det
+    if cxx > eps:
+        return cxv / cxx, 0.0
+    if cyy > eps:
+        return 0.0, cyv / cyy
+    return 0.0, 0.0
+
+
+@_jit
+def affine_gradients(x, y, n, h, l, gi0, gj0, nxc, nyc, state, cux, cuy, cvx, cvy):
+    """Each particle's velocity gradient (1/s) from the new grid field (S_UNEW, S_VNEW,
+    flags S_UW, S_VW): the weighted least-squares plane through the 3 x 3 points of each
+    component that G2P reads, weights S. The affine P2G's C_p."""
+    gny = state.shape[0]
+    gnx = state.shape[1]
+    inv_h = 1.0 / h
+    r = l * inv_h
+    for p in range(n):
+        qx = x[p] * inv_h
+        qy = y[p] * inv_h
+        ia, sxa = _s_triple(qx, 0.0, r)
+        ib, sxb = _s_triple(qx, 0.5, r)
+        ja, sya = _s_triple(qy, 0.0, r)
+        jb, syb = _s_triple(qy, 0.5, r)
+        cux[p], cuy[p] = _fit3x3(state, S_UNEW, S_UW, ia, jb, sxa, syb, 0.0, 0.5, h,
+                                 x[p], y[p], nxc, nyc - 1, gi0, gj0, gnx, gny)
+        cvx[p], cvy[p] = _fit3x3(state, S_VNEW, S_VW, ib, ja, sxb, sya, 0.5, 0.0, h,
+                                 x[p], y[p], nxc - 1, nyc, gi0, gj0, gnx, gny)
+
+
 # ----------------------------------------------------------------------------------
 # G2P
 # ----------------------------------------------------------------------------------
@@ -286,10 +433,12 @@ def _gather3x3(state, fold, fnew, fw, star, fstar, i0, j0, sx, sy, imax, jmax, g
 
 @_jit
 def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-         star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, want_pic):
+         star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, want_pic, cux, cuy, cvx, cvy,
+         want_grad):
     """g2p, and with fustar >= 0 also the PIC interpolation of star - new (see
     g2p_with_increment) in the same pass; with want_pic, v_PIC itself into pic_u, pic_v
-    (the particle's own velocity where the included weight sum is 0)."""
+    (the particle's own velocity where the included weight sum is 0); with want_grad,
+    the gradients of affine_gradients into cux ... cvy."""
     gny = state.shape[0]
     gnx = state.shape[1]
     inv_h = 1.0 / h
@@ -309,6 +458,9 @@ def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
         sw, sn, sd, si, nb = _gather3x3(state, S_UOLD, S_UNEW, S_UW, star, fustar, ia, jb,
                                         sxa, syb, nxc, nyc - 1, gi0, gj0, gnx, gny)
         bad += nb
+        if want_grad:
+            cux[p], cuy[p] = _fit3x3(state, S_UNEW, S_UW, ia, jb, sxa, syb, 0.0, 0.5, h,
+                                     x[p], y[p], nxc, nyc - 1, gi0, gj0, gnx, gny)
         if sw > 0.0:
             out_u[p] = alpha * (up + sd / sw) + beta * (sn / sw)
             if fustar >= 0:
@@ -325,6 +477,9 @@ def _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
         sw, sn, sd, si, nb = _gather3x3(state, S_VOLD, S_VNEW, S_VW, star, fvstar, ib, ja,
                                         sxb, sya, nxc - 1, nyc, gi0, gj0, gnx, gny)
         bad += nb
+        if want_grad:
+            cvx[p], cvy[p] = _fit3x3(state, S_VNEW, S_VW, ib, ja, sxb, sya, 0.5, 0.0, h,
+                                     x[p], y[p], nxc - 1, nyc, gi0, gj0, gnx, gny)
         if sw > 0.0:
             out_v[p] = alpha * (vp + sd / sw) + beta * (sn / sw)
             if fvstar >= 0:
@@ -351,7 +506,8 @@ def g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v):
     weight reads at valid locations outside the local array (0 = fine).
     """
     return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-                state, -1, -1, out_u, out_v, out_u, out_v, False)
+                state, -1, -1, out_u, out_v, out_u, out_v, False, out_u, out_u, out_u,
+                out_u, False)
 
 
 @_jit
@@ -362,16 +518,20 @@ def g2p_with_increment(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, ou
     into out_dv); 0 where the included weight sum is 0. star: local ghosted array of
     the same (gny, gnx) layout (the pressure solve's faces: v* - v^{n+1}, m/s)."""
     return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-                star, fustar, fvstar, out_du, out_dv, out_du, out_dv, False)
+                star, fustar, fvstar, out_du, out_dv, out_du, out_dv, False, out_u, out_u,
+                out_u, out_u, False)
 
 
 @_jit
 def g2p_with_pic(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-                 star, fustar, fvstar, out_du, out_dv, pic_u, pic_v):
+                 star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, cux, cuy, cvx, cvy,
+                 want_grad):
     """g2p_with_increment (fustar = fvstar = -1: none), and in the same pass v_PIC
-    (m/s) into pic_u, pic_v: the move's midpoint correction starts from it."""
+    (m/s) into pic_u, pic_v: the move's midpoint correction starts from it; with
+    want_grad, also affine_gradients' C_p (1/s) into cux, cuy, cvx, cvy."""
     return _g2p(x, y, u, v, n, h, l, gi0, gj0, nxc, nyc, state, alpha, out_u, out_v,
-                star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, True)
+                star, fustar, fvstar, out_du, out_dv, pic_u, pic_v, True, cux, cuy, cvx,
+                cvy, want_grad)
 
 
 # ----------------------------------------------------------------------------------

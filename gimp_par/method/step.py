@@ -1,12 +1,14 @@
 """One time step of the uGIMP incompressible solver, in the order of METHOD.md.
 
-1. P2G (S*): mass and momentum onto the staggered faces and cell centres, reverse
-   scatter-add of ghost contributions, ghost fill.
+1. P2G (S*): mass and momentum onto the staggered faces and cell centres (with
+   `affine_p2g`, each particle's velocity extended by its gradient C_p to the grid
+   point), reverse scatter-add of ghost contributions, ghost fill.
 2. Face velocities v^n (the light phase keeps its velocity: air memory) and the
    intermediate velocity v* = v^n + dt g (+ dt nu lap v^n when viscosity is modelled).
 3. The variational pressure solve and the projection v^{n+1} = v* - dt/rho G p.
 4. G2P (bilinear uGIMP S, renormalised over faces with mass or a prescribed velocity):
-   v_MPM = alpha v_FLIP + (1 - alpha) v_PIC.
+   v_MPM = alpha v_FLIP + (1 - alpha) v_PIC; with `affine_p2g`, C_p = the weighted
+   least-squares gradient of v^{n+1} over the points G2P reads.
 5. SPH pressure gradient (when beta < 1): least-squares particle pressure, ghost
    particles, <grad p>_a = sum_b (p_a + p_b) grad W_ab V_b, v_SPH = v^n + dt (g - <grad p>/rho).
 6. v = beta_a v_MPM + (1 - beta_a) v_SPH, with beta_a raised to 1 near walls.
@@ -52,6 +54,9 @@ class Physics:
     # where each particle's radius scales with its share of the space (Stepper.step)
     sph_reach: float = 0.0
     scheme: str = "rate"  # "rate" or "paper": how alpha acts in time (flip_fraction)
+    # P2G of u_p + C_p (x_I - x_p), C_p the grid's velocity gradient at the particle
+    # (kernels.gimp.p2g_affine; docs/method.md section 1)
+    affine_p2g: bool = False
 
     @property
     def has_sph(self) -> bool:
@@ -138,9 +143,14 @@ class Stepper:
         acc = g.local_view(g.p2g_local, N_P2G_FIELDS)
         acc[...] = 0.0
         gi0, gj0 = g.origin
-        bad = gimp.p2g(
-            p.x, p.y, p.u, p.v, p.mass, p.n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, acc
-        )
+        if self.phys.affine_p2g:
+            bad = gimp.p2g_affine(
+                p.x, p.y, p.u, p.v, p.mass, p.cux, p.cuy, p.cvx, p.cvy, p.n, g.h,
+                self.half_width, gi0, gj0, g.nxc, g.nyc, acc)
+        else:
+            bad = gimp.p2g(
+                p.x, p.y, p.u, p.v, p.mass, p.n, g.h, self.half_width, gi0, gj0, g.nxc,
+                g.nyc, acc)
         g.reverse_scatter_add()
         return g.local_view(g.p2g_local, N_P2G_FIELDS), int(bad)
 
@@ -300,11 +310,17 @@ class Stepper:
                 # term's mirror force as it blends the pressure's (docs/method.md sec. 6)
                 before_push = self.free_velocities(dt)
                 fu, fv = 0, 1
+            # with the affine P2G, the next P2G's C_p in the same pass: the gradient of the
+            # projected field at the particle
             bad += gimp.g2p_with_pic(
                 p.x, p.y, p.u, p.v, n, g.h, self.half_width, gi0, gj0, g.nxc, g.nyc, state,
-                alpha, u_mpm, v_mpm, before_push, fu, fv, du, dv, pic_u, pic_v)
+                alpha, u_mpm, v_mpm, before_push, fu, fv, du, dv, pic_u, pic_v,
+                p.cux, p.cuy, p.cvx, p.cvy, ph.affine_p2g)
         else:
             bad += self.grid_to_particles(state, alpha, u_mpm, v_mpm)
+            if ph.affine_p2g:
+                gimp.affine_gradients(p.x, p.y, n, g.h, self.half_width, gi0, gj0, g.nxc,
+                                      g.nyc, state, p.cux, p.cuy, p.cvx, p.cvy)
         t0 = T.add("g2p", t0)
 
         min_dist = math.inf

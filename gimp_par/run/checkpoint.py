@@ -41,7 +41,7 @@ if TYPE_CHECKING:
     from gimp_par.run.simulation import Simulation
 
 CHECKPOINT_DIR = "checkpoints"
-FORMAT = "gimp_par-checkpoint/1"
+FORMAT = "gimp_par-checkpoint/2"  # 2: the particles carry their velocity gradient (cux ... cvy)
 _NAME = re.compile(r"ckpt_(\d{9})\.h5")
 
 

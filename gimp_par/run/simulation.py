@@ -130,6 +130,7 @@ class Simulation:
             sph_velocity_base=case.method.sph_velocity_base,
             sph_reach=case.sph_reach,
             scheme=case.method.scheme,
+            affine_p2g=case.method.affine_p2g,
         )
         # omega^2 = sph_stiffness * P of the SPH term's fastest lattice mode (1/s^2 per
         # Pa): the explicit stability limit of the step (docs/method.md section 7)

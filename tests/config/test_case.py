@@ -94,7 +94,7 @@ def test_dam_break_matches_the_paper():
 
 def test_dam_break_cfl_differs_only_in_the_step():
     """The same scene and method parameters; the step, and the scheme with its derived
-    pressure fit radius, band and wall beta ramp ("paper" for the paper's case, the
+    pressure fit radius, band, wall beta ramp and P2G ("paper" for the paper's case, the
     default "rate" for CFL)."""
     a = load_case(CASES / "dam_break.toml")
     b = load_case(CASES / "dam_break_cfl.toml")
@@ -104,8 +104,10 @@ def test_dam_break_cfl_differs_only_in_the_step():
     assert (a.method.pressure_fit_radius, b.method.pressure_fit_radius) == (2.7, 2.0)
     assert (a.method.pressure_band, b.method.pressure_band) == (0, 4)
     assert (a.method.wall_beta_width, b.method.wall_beta_width) == (1.5, 0.0)
+    assert (a.method.affine_p2g, b.method.affine_p2g) == (False, True)
     assert dataclasses.replace(a.method, scheme="rate", pressure_fit_radius=2.0,
-                               pressure_band=4, wall_beta_width=0.0) == b.method
+                               pressure_band=4, wall_beta_width=0.0,
+                               affine_p2g=True) == b.method
     same = ("tank", "grid", "particles", "fluid", "physics", "output", "probes",
             "pressure")
     for field in same:
@@ -129,14 +131,15 @@ def test_defaults():
     assert c.fluid.density == 1000.0 and c.fluid.blocks[0].u == 0.0
     assert c.physics.gravity == (0.0, -9.8)
     # an open tank under scheme "rate": the pressure band of 4 cells by default, no beta
-    # ramp at walls
+    # ramp at walls, the affine P2G
     assert c.method == c.method.__class__("rate", 0.9, 0.1, 2.7, 2.0, 1e-3, 0.0,
-                                          pressure_band=4)
+                                          pressure_band=4, affine_p2g=True)
     closed = parse_case(MINIMAL, "<closed>", ["tank.walls.top=free-slip"])
     assert closed.method.pressure_band == 0
     paper = parse_case(MINIMAL, "<paper>", ["method.scheme=paper"])
     assert paper.method.pressure_band == 0
     assert paper.method.wall_beta_width == 1.5  # the paper raises beta near walls
+    assert not paper.method.affine_p2g  # the paper's P2G spreads a constant velocity
     assert c.time.dt_max == math.inf and c.time.dt_min == 1e-9
     assert c.output.interval == 0.5 / 20
     assert c.output.timeseries_interval == 0.5 / 200

@@ -407,8 +407,14 @@ def test_g2p_with_pic_gives_the_pic_velocity_of_the_same_pass(with_increment: bo
     star = rng.standard_normal((*st.shape[:2], 3))
     fu, fv = (2, 0) if with_increment else (-1, -1)
     ou, ov, du, dv, pu, pv = (np.full(n, np.nan) for _ in range(6))
+    c = [np.full(n, np.nan) for _ in range(4)]
     assert gk.g2p_with_pic(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha, ou, ov,
-                           star, fu, fv, du, dv, pu, pv) == 0
+                           star, fu, fv, du, dv, pu, pv, *c, True) == 0
+    # the affine P2G's gradients of the same pass are affine_gradients' bit for bit
+    rc = [np.full(n, np.nan) for _ in range(4)]
+    gk.affine_gradients(x, y, n, H, l, -GW, -GW, NXC, NYC, st, *rc)
+    for a, b in zip(c, rc, strict=True):
+        np.testing.assert_array_equal(a, b)
     ru, rv, rdu, rdv = (np.full(n, np.nan) for _ in range(4))
     assert gk.g2p_with_increment(x, y, up, vp, n, H, l, -GW, -GW, NXC, NYC, st, alpha,
                                  ru, rv, star, fu, fv, rdu, rdv) == 0
@@ -420,3 +426,65 @@ def test_g2p_with_pic_gives_the_pic_velocity_of_the_same_pass(with_increment: bo
     np.testing.assert_array_equal(pu, ru)
     np.testing.assert_array_equal(pv, rv)
     assert 0 < int((ru == up).sum()) < n // 5  # some particles see no included weight
+
+
+# ---------------------------------------------------------------- affine P2G
+LIN_U = (0.3, 1.7, -2.1)  # u = a + b x + c y (m/s, 1/s)
+LIN_V = (-0.8, 0.6, 1.3)
+
+
+def _lin(coef, x, y):
+    return coef[0] + coef[1] * x + coef[2] * y
+
+
+@pytest.mark.parametrize("l", [H / 2, H / 4])
+def test_affine_p2g_gives_a_linear_field_exactly_on_disordered_particles(l):
+    """Particles at random positions carrying a linear field and its gradient: every face
+    with mass gets the field's value at the face (P/m), where the constant P2G gets the
+    value at the particles' weighted centroid, an error of order h |grad u|."""
+    rng = np.random.default_rng(7)
+    n = 2000
+    x, y = _random_particles(rng, n, l)
+    u, v = _lin(LIN_U, x, y), _lin(LIN_V, x, y)
+    mass = rng.uniform(0.5, 2.0, n)
+    cux, cuy = np.full(n, LIN_U[1]), np.full(n, LIN_U[2])
+    cvx, cvy = np.full(n, LIN_V[1]), np.full(n, LIN_V[2])
+    acc = _zeros_acc()
+    assert gk.p2g_affine(x, y, u, v, mass, cux, cuy, cvx, cvy, n, H, l, -GW, -GW, NXC, NYC,
+                         acc) == 0
+    plain = _zeros_acc()
+    assert gk.p2g(x, y, u, v, mass, n, H, l, -GW, -GW, NXC, NYC, plain) == 0
+    # mass is the constant P2G's, bit for bit
+    for f in (gk.F_MU, gk.F_MV, gk.F_MC):
+        assert np.array_equal(acc[..., f], plain[..., f])
+    for loc, fm, fp, coef in (("u", gk.F_MU, gk.F_PU, LIN_U), ("v", gk.F_MV, gk.F_PV, LIN_V)):
+        xs, ys = _node_xy(loc, -GW, -GW, acc.shape[:2])
+        has = acc[..., fm] > 1e-9
+        exact = _lin(coef, xs, ys)[has]
+        np.testing.assert_allclose(acc[..., fp][has] / acc[..., fm][has], exact,
+                                   rtol=0, atol=1e-12)
+        err_plain = np.abs(plain[..., fp][has] / plain[..., fm][has] - exact).max()
+        assert err_plain > 1e-2 * H  # what the affine extension removes
+
+
+@pytest.mark.parametrize("l", [H / 2, H / 4])
+def test_affine_gradients_recover_a_linear_field(l):
+    """The least-squares gradient of a linear grid field is exact at every particle, also
+    next to the tank's sides, where G2P includes fewer points."""
+    rng = np.random.default_rng(8)
+    n = 600
+    x, y = _random_particles(rng, n, l)
+    st = _linear_state(lambda a, b: _lin(LIN_U, a, b), lambda a, b: _lin(LIN_V, a, b), rng)
+    st[..., gk.S_UNEW] = _lin(LIN_U, *_node_xy("u", -GW, -GW, st.shape[:2]))
+    st[..., gk.S_VNEW] = _lin(LIN_V, *_node_xy("v", -GW, -GW, st.shape[:2]))
+    c = [np.empty(n) for _ in range(4)]
+    gk.affine_gradients(x, y, n, H, l, -GW, -GW, NXC, NYC, st, *c)
+    for got, want in zip(c, (LIN_U[1], LIN_U[2], LIN_V[1], LIN_V[2]), strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-10)
+    # a particle whose included points span one direction only gets 0 in the other
+    st[..., gk.S_UW] = 0.0
+    st[GW + 3, :, gk.S_UW] = 1.0  # u faces of one row (j = 3) only
+    xp, yp = np.array([0.55]), np.array([3.5 * H])
+    cu = [np.empty(1) for _ in range(4)]
+    gk.affine_gradients(xp, yp, 1, H, l, -GW, -GW, NXC, NYC, st, *cu)
+    assert cu[0][0] == pytest.approx(LIN_U[1], abs=1e-10) and cu[1][0] == 0.0

@@ -69,12 +69,12 @@ def _sampled(rows: list[dict], key: str) -> np.ndarray:
 def test_smaller_step_does_not_change_the_front_or_height(comm: MPI.Comm, scheme: str
                                                           ) -> None:
     """a/h = 10 dam break to t = 0.3 s at CFL 1 and CFL 0.2: with the default scheme the
-    fronts agree to 0.5% on average (measured 0.12%) and the residual heights to 1%
-    (measured 0.71%; 2.29% while the wall faces removed the particles' wall-relative
-    velocity in full at every step and beta ramped to 1 near them, docs/method.md
-    sections 2 and 6); with the paper's per-step blend the smaller step damps more and
-    the fronts part by more than 1% (measured 2.0%), so the bound on "rate" fails for
-    "paper"."""
+    fronts agree to 0.5% on average (measured 0.21%; 0.12% with the constant P2G) and the
+    residual heights to 1% (measured 0.43%; 0.71% with the constant P2G; 2.29% while the
+    wall faces removed the particles' wall-relative velocity in full at every step and
+    beta ramped to 1 near them, docs/method.md sections 2 and 6); with the paper's
+    per-step blend the smaller step damps more and the fronts part by more than 1%
+    (measured 2.0%), so the bound on "rate" fails for "paper"."""
     runs = [_run(comm, COARSE_DAM, [f"time.cfl={c}", f"method.scheme={scheme}"])
             for c in (1, 0.2)]
 

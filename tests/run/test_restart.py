@@ -109,7 +109,7 @@ def test_kill_9_then_restart_is_bit_identical(tmp_path: Path, reference: Path) -
     # every complete checkpoint is readable (a partial one can only be a *.tmp file)
     for ckpt in (out / "checkpoints").glob("ckpt_*.h5"):
         with h5py.File(ckpt, "r") as f:
-            assert f.attrs["format"] == "gimp_par-checkpoint/1"
+            assert f.attrs["format"] == "gimp_par-checkpoint/2"
     res = run(["--restart", "latest", "--out", str(out), "--quiet"])
     assert res.returncode == 0, res.stderr
     info = json.loads((out / "run.json").read_text())

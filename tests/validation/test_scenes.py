@@ -152,16 +152,22 @@ COARSE_OBSTACLE = [  # a/h = 10; the block on cell faces of h = 14.6 mm: 2 x 3 c
 
 
 def test_dam_break_over_an_obstacle(comm: MPI.Comm) -> None:
-    """No particle's domain enters the block, mass is kept, and the water passes over the
-    block to the far side (measured at a/h = 10: 38% of the particles beyond it at 0.5 s;
-    at a/h = 40: 42%, docs/validation.md)."""
+    """No particle's domain enters the block, no mass is lost but through the open top, and
+    the water passes over the block to the far side (measured at a/h = 10: 38% of the
+    particles beyond it at 0.5 s; at a/h = 40: 42%, docs/validation.md)."""
     sim, rows = run_case(comm, "cases/dam_break_obstacle.toml", COARSE_OBSTACLE)
     ob = sim.case.obstacles[0]
     p, half = sim.parts, 0.5 * sim.case.particles.spacing
     inside = (p.x > ob.x0 - half + 1e-12) & (p.x < ob.x1 + half - 1e-12) & \
         (p.y < ob.y1 + half - 1e-12)
     assert comm.allreduce(int(inside.sum())) == 0
-    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"], rel=1e-12)
+    # mass is kept but for spray of the run-up on the far wall that leaves through the
+    # open top (1 of the 200 particles at 0.39 s, measured with the affine P2G; none with
+    # the constant one)
+    removed = int(rows[-1]["removed"])  # cumulative
+    m_p = sim.case.fluid.density * sim.case.particles.spacing ** 2
+    assert removed <= 0.01 * sim.case.n_particles
+    assert rows[-1]["mass"] == pytest.approx(rows[0]["mass"] - removed * m_p, rel=1e-12)
     beyond = comm.allreduce(int(np.sum(p.x > ob.x1))) / sim.case.n_particles
     assert beyond > 0.05
     assert max(r["ksp_its_max"] for r in rows) <= 100

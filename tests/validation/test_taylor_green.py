@@ -67,6 +67,26 @@ def test_viscous_decay_of_a_slow_vortex(comm: MPI.Comm) -> None:
     assert err <= SLOW_TOLERANCE
 
 
+# The full-speed vortex (Re = 10) at 32 x 32 cells, the case's 0.5 s: 205 steps at the
+# viscous limit, about 1.5 s wall. Measured (1 rank): decay rate +5.2% from the exact 3.948
+# 1/s with the affine P2G (the "rate" default), +11.9% with the paper's constant P2G
+# (`method.affine_p2g=false`), which this bound refuses; +1.6% and +6.5% at 64 x 64 (the
+# gate, docs/validation.md)
+FULL_SPEED_32 = ["grid.cell_size=0.03125", "output.interval=0"]
+FULL_SPEED_TOLERANCE = 0.07
+
+
+def test_full_speed_decay_rate_with_the_affine_p2g(comm: MPI.Comm) -> None:
+    """32 x 32 cells, U = 1 m/s: the decay rate within FULL_SPEED_TOLERANCE of the exact
+    one. The scheme's own excess comes from the particles' disorder, which the constant P2G
+    turns into grid-scale noise for the viscous term to damp."""
+    sim, rows = run_case(comm, "cases/taylor_green.toml", FULL_SPEED_32)
+    assert sim.case.method.affine_p2g
+    res = checks.taylor_green(sim.case, series(rows))
+    sim.destroy()
+    assert abs(res["decay_rate_signed_error"]) <= FULL_SPEED_TOLERANCE, res
+
+
 # The inviscid vortex at 32 x 32 cells to t = 0.1 s, the default blends, at two fixed
 # steps 4 times apart (42 and 164 steps)
 INVISCID_32 = ["grid.cell_size=0.03125", "fluid.viscosity=0", "time.end=0.1",
@@ -75,7 +95,8 @@ INVISCID_32 = ["grid.cell_size=0.03125", "fluid.viscosity=0", "time.end=0.1",
 
 def test_scheme_loss_does_not_grow_as_the_step_shrinks(comm: MPI.Comm) -> None:
     """The energy the scheme itself loses does not depend on dt: at dt = 2.4e-3 and
-    6.1e-4 s the inviscid vortex loses 3.22 and 3.09 J of 250 (measured, 1 rank). When
+    6.1e-4 s the inviscid vortex loses 2.76 and 2.64 J of 250 (measured, 1 rank; 3.22 and
+    3.09 J with the constant P2G, `method.affine_p2g=false`). When
     the wall faces removed the particles' wall-relative velocity in full at every step
     (the paper's rule, before scheme "rate" made it a rate) it lost 4.90 and 6.39 J: 30%
     more at the smaller step, which this bound (10%) refuses (docs/convergence.md)."""
