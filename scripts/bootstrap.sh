@@ -52,6 +52,12 @@ fi
 # Python's own CFLAGS carry -g, which on petsc4py's one large C file adds a third to
 # the compile (petsc4py measured alone: 284 s with -g0 against 385 s; the same -O3 code)
 nodebug="${CFLAGS:-} -g0"
+# petsc4py and h5py are thin wrappers around C libraries (PETSc and HDF5, built -O3):
+# their own code compiled at -O1 builds in 125 s instead of 290 s (petsc4py) and 89 s
+# instead of 128 s (h5py), and gimp_par runs as fast on it (measured alternately,
+# 2026-12-18: the fast preset 0.94-0.97 s against 0.92-1.00 s, the README's main job
+# 12.7-12.9 s against 12.9-15.5 s, GAMG at a/h = 80 5.57-5.62 s against 5.58-5.67 s)
+wrapper="$nodebug -O1"
 if ! have mpi4py; then
   log "building mpi4py against MPICH (about 1 min cold)"
   CFLAGS=$nodebug MPICC=mpicc.mpich CC=mpicc.mpich pipi --no-binary mpi4py mpi4py
@@ -65,12 +71,12 @@ if ! have petsc4py; then
   # without build isolation: in an isolated build environment pip fetches the newest
   # PETSc of the range petsc4py asks for (the constraints do not reach it) and builds it a
   # second time, with Fortran and the default options (measured: about 8 min more)
-  log "building petsc4py (about 5 min cold)"
-  CFLAGS=$nodebug pipi --no-build-isolation petsc4py
+  log "building petsc4py (about 2 min cold)"
+  CFLAGS=$wrapper pipi --no-build-isolation petsc4py
 fi
 if ! "$py" -c 'import h5py, sys; sys.exit(0 if h5py.get_config().mpi else 1)' 2>/dev/null; then
-  log "building parallel h5py against MPICH's HDF5 (about 2 min cold)"
-  CFLAGS=$nodebug HDF5_MPI=ON HDF5_PKGCONFIG_NAME=hdf5-mpich H5PY_SETUP_REQUIRES=0 \
+  log "building parallel h5py against MPICH's HDF5 (about 1.5 min cold)"
+  CFLAGS=$wrapper HDF5_MPI=ON HDF5_PKGCONFIG_NAME=hdf5-mpich H5PY_SETUP_REQUIRES=0 \
     CC=mpicc.mpich pipi --no-build-isolation --no-binary h5py h5py
 fi
 if ! have matplotlib pytest ruff hypothesis; then
