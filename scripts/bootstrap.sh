@@ -6,6 +6,8 @@
 #           built against MPICH, PETSc + petsc4py built from source, and gimp_par itself
 #   numba:  the kernels compiled once into their cache (a 2-rank dam break of 0.01 s)
 #
+# Cold (nothing installed, empty pip cache) on the 2-core CI machine kind: 677 s after
+# apt on 2026-12-18, PETSc's build most of it (371-491 s); apt adds about a minute.
 # A second run finds everything in place and takes seconds; pip's wheel cache makes a
 # re-install on the same machine fast too. Versions come from scripts/constraints.txt.
 set -euo pipefail
