@@ -120,3 +120,32 @@ def test_the_check_needs_one_darcy_zone_on_the_floor() -> None:
     with pytest.raises(CaseError, match="Darcy-only"):
         seepage.dam_zone(load_case(ROOT / "cases/dupuit_dam.toml",
                                    ["porous[0].forchheimer=100"]))
+
+
+@pytest.fixture(scope="module")
+def dry_result(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The check of cases/dupuit_dam_dry.toml (no downstream reservoir: h2 -> a film on
+    the floor) at the same coarse resolution."""
+    out = tmp_path_factory.mktemp("dupuit_dry") / "run"
+    cmd = [sys.executable, "-m", "gimp_par", "cases/dupuit_dam_dry.toml", "--out", str(out),
+           "--quiet", *COARSE]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    r = json.loads((out / "checks.json").read_text()) if checks.main(
+        ["dupuit_dam", str(out)]) == 0 else {}
+    return r
+
+
+def test_dry_floor_discharge_within_three_percent(dry_result: dict) -> None:
+    """Charnyi's q = K (h1^2 - h2^2) / (2 L) holds down to h2 = 0: with the water running
+    off the floor downstream (measured at h = 1 cm to 14 s: h2 = 5 mm, q -2.1% of
+    Charnyi's) the check passes, the level downstream is a film below a cell and the
+    upstream one sits at its crest. (The outflow's count lags the dam's q by 14% in this
+    window, by 0.4% over 8-16 s of the case's 16 s: the film takes that long to settle,
+    so it is reported, not gated here.)"""
+    assert dry_result, "the check failed"
+    q, q_d = dry_result["q_m2_s"], dry_result["q_dupuit_m2_s"]
+    assert abs(q - q_d) / q_d < 0.03, (q, q_d)
+    assert 0.0 < dry_result["h2_m"] < 0.01, dry_result["h2_m"]
+    assert CRESTS[0] < dry_result["h1_m"] < CRESTS[0] + 0.01, dry_result["h1_m"]
