@@ -13,6 +13,9 @@ Weights
   point. In 1D a domain of length ``2 l <= h`` overlaps at most **2** consecutive
   grid-point squares, so P2G touches 2 x 2 points per location type. The two weights
   are computed as ``w0`` and ``1 - w0`` so that they sum to 1 exactly.
+* ``p2g_affine`` spreads ``v_p + C_p (x_I - x_p)`` instead of ``v_p`` (the same
+  weights and mass); ``C_p`` is the least-squares gradient of the projected field over
+  the points G2P reads (``affine_gradients``, or in G2P's own pass with ``want_grad``).
 * G2P uses the uGIMP function ``S`` (Bardenhagen & Kober 2004), support
   ``|xi| < h + l <= 3h/2``: with ``i0`` the nearest grid point only ``i0 - 1, i0, i0 + 1``
   can have a nonzero weight, so G2P reads 3 x 3 points per component.
