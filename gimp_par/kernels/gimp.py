@@ -196,41 +196,6 @@ def _scatter2x2(acc, fa, va, fb, vb, two, i0, j0, wx0, wx1, wy0, wy1,
     return bad
 
 
-@_jit
-def p2g(x, y, u, v, mass, n, h, l, gi0, gj0, nxc, nyc, acc):
-    """Particle to grid with S* (METHOD.md eqs. 2-3); accumulates into acc.
-
-    acc: local ghosted array (gny, gnx, 5), fields F_MU, F_PU, F_MV, F_PV, F_MC;
-    it is *added to* (the caller zeroes it). Returns the number of nonzero
-    contributions to valid locations that fell outside acc (0 = fine).
-    """
-    gny = acc.shape[0]
-    gnx = acc.shape[1]
-    inv_h = 1.0 / h
-    rr = 2.0 * l * inv_h
-    bad = 0
-    for p in range(n):
-        qx = x[p] * inv_h
-        qy = y[p] * inv_h
-        m = mass[p]
-        # x-direction: u faces at i h (off 0), cells / v faces at (i + 1/2) h
-        ia, ax0, ax1 = _sstar_pair(qx, 0.0, rr)
-        ib, bx0, bx1 = _sstar_pair(qx, 0.5, rr)
-        # y-direction: v faces at j h (off 0), cells / u faces at (j + 1/2) h
-        ja, ay0, ay1 = _sstar_pair(qy, 0.0, rr)
-        jb, by0, by1 = _sstar_pair(qy, 0.5, rr)
-        # u faces: x off 0, y off 1/2; valid 0<=i<=nxc, 0<=j<nyc
-        bad += _scatter2x2(acc, F_MU, m, F_PU, m * u[p], True, ia, jb, ax0, ax1, by0, by1,
-                           nxc, nyc - 1, gi0, gj0, gnx, gny)
-        # v faces: x off 1/2, y off 0; valid 0<=i<nxc, 0<=j<=nyc
-        bad += _scatter2x2(acc, F_MV, m, F_PV, m * v[p], True, ib, ja, bx0, bx1, ay0, ay1,
-                           nxc - 1, nyc, gi0, gj0, gnx, gny)
-        # cells: x off 1/2, y off 1/2; valid 0<=i<nxc, 0<=j<nyc
-        bad += _scatter2x2(acc, F_MC, m, F_MC, 0.0, False, ib, jb, bx0, bx1, by0, by1,
-                           nxc - 1, nyc - 1, gi0, gj0, gnx, gny)
-    return bad
-
-
 @_jit_inline
 def _scatter2x2_affine(acc, fa, fb, m, vel, cx, cy, xp, yp, xoff, yoff, h, i0, j0,
                        wx0, wx1, wy0, wy1, imax, jmax, gi0, gj0, gnx, gny):
@@ -261,10 +226,8 @@ def _scatter2x2_affine(acc, fa, fb, m, vel, cx, cy, xp, yp, xoff, yoff, h, i0, j
 
 
 @_jit
-def p2g_affine(x, y, u, v, mass, cux, cuy, cvx, cvy, n, h, l, gi0, gj0, nxc, nyc, acc):
-    """p2g with each particle's velocity extended affinely to the grid point,
-    u_p + C_u . (x_I - x_p) (cux = du/dx, cuy = du/dy, 1/s; likewise v): a linear field
-    reaches the grid exactly however the particles lie (docs/method.md section 1)."""
+def _p2g(x, y, u, v, mass, cux, cuy, cvx, cvy, affine, n, h, l, gi0, gj0, nxc, nyc, acc):
+    """p2g, and with `affine` p2g_affine (cux ... cvy read only then)."""
     gny = acc.shape[0]
     gnx = acc.shape[1]
     inv_h = 1.0 / h
@@ -274,19 +237,50 @@ def p2g_affine(x, y, u, v, mass, cux, cuy, cvx, cvy, n, h, l, gi0, gj0, nxc, nyc
         qx = x[p] * inv_h
         qy = y[p] * inv_h
         m = mass[p]
+        # x-direction: u faces at i h (off 0), cells / v faces at (i + 1/2) h
         ia, ax0, ax1 = _sstar_pair(qx, 0.0, rr)
         ib, bx0, bx1 = _sstar_pair(qx, 0.5, rr)
+        # y-direction: v faces at j h (off 0), cells / u faces at (j + 1/2) h
         ja, ay0, ay1 = _sstar_pair(qy, 0.0, rr)
         jb, by0, by1 = _sstar_pair(qy, 0.5, rr)
-        bad += _scatter2x2_affine(acc, F_MU, F_PU, m, u[p], cux[p], cuy[p], x[p], y[p],
-                                  0.0, 0.5, h, ia, jb, ax0, ax1, by0, by1, nxc, nyc - 1,
-                                  gi0, gj0, gnx, gny)
-        bad += _scatter2x2_affine(acc, F_MV, F_PV, m, v[p], cvx[p], cvy[p], x[p], y[p],
-                                  0.5, 0.0, h, ib, ja, bx0, bx1, ay0, ay1, nxc - 1, nyc,
-                                  gi0, gj0, gnx, gny)
+        # u faces: x off 0, y off 1/2; valid 0<=i<=nxc, 0<=j<nyc
+        # v faces: x off 1/2, y off 0; valid 0<=i<nxc, 0<=j<=nyc
+        if affine:
+            bad += _scatter2x2_affine(acc, F_MU, F_PU, m, u[p], cux[p], cuy[p], x[p],
+                                      y[p], 0.0, 0.5, h, ia, jb, ax0, ax1, by0, by1, nxc,
+                                      nyc - 1, gi0, gj0, gnx, gny)
+            bad += _scatter2x2_affine(acc, F_MV, F_PV, m, v[p], cvx[p], cvy[p], x[p],
+                                      y[p], 0.5, 0.0, h, ib, ja, bx0, bx1, ay0, ay1,
+                                      nxc - 1, nyc, gi0, gj0, gnx, gny)
+        else:
+            bad += _scatter2x2(acc, F_MU, m, F_PU, m * u[p], True, ia, jb, ax0, ax1, by0,
+                               by1, nxc, nyc - 1, gi0, gj0, gnx, gny)
+            bad += _scatter2x2(acc, F_MV, m, F_PV, m * v[p], True, ib, ja, bx0, bx1, ay0,
+                               ay1, nxc - 1, nyc, gi0, gj0, gnx, gny)
+        # cells: x off 1/2, y off 1/2; valid 0<=i<nxc, 0<=j<nyc
         bad += _scatter2x2(acc, F_MC, m, F_MC, 0.0, False, ib, jb, bx0, bx1, by0, by1,
                            nxc - 1, nyc - 1, gi0, gj0, gnx, gny)
     return bad
+
+
+@_jit
+def p2g(x, y, u, v, mass, n, h, l, gi0, gj0, nxc, nyc, acc):
+    """Particle to grid with S* (METHOD.md eqs. 2-3); accumulates into acc.
+
+    acc: local ghosted array (gny, gnx, 5), fields F_MU, F_PU, F_MV, F_PV, F_MC;
+    it is *added to* (the caller zeroes it). Returns the number of nonzero
+    contributions to valid locations that fell outside acc (0 = fine).
+    """
+    return _p2g(x, y, u, v, mass, u, u, u, u, False, n, h, l, gi0, gj0, nxc, nyc, acc)
+
+
+@_jit
+def p2g_affine(x, y, u, v, mass, cux, cuy, cvx, cvy, n, h, l, gi0, gj0, nxc, nyc, acc):
+    """p2g with each particle's velocity extended affinely to the grid point,
+    u_p + C_u . (x_I - x_p) (cux = du/dx, cuy = du/dy, 1/s; likewise v): a linear field
+    reaches the grid exactly however the particles lie (docs/method.md section 1)."""
+    return _p2g(x, y, u, v, mass, cux, cuy, cvx, cvy, True, n, h, l, gi0, gj0, nxc, nyc,
+                acc)
 
 
 @_jit_inline

@@ -32,12 +32,11 @@ CRESTS = (0.10, 0.05)  # m: the left outflow's and the right outflow's lower end
 DENSITY_BOUND = 0.05  # the pore water's density in the dam, relative to rho
 
 
-@pytest.fixture(scope="module")
-def result(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """The coarse run's check (checks.json)."""
-    out = tmp_path_factory.mktemp("dupuit") / "run"
-    cmd = [sys.executable, "-m", "gimp_par", "cases/dupuit_dam.toml", "--out", str(out),
-           "--quiet", *COARSE]
+def _checked_run(out: Path, case_file: str) -> dict:
+    """Run `case_file` at the coarse resolution into `out` (a subprocess) and return its
+    check (checks.json) with the check's exit code and the run directory."""
+    cmd = [sys.executable, "-m", "gimp_par", case_file, "--out", str(out), "--quiet",
+           *COARSE]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     assert res.returncode == 0, res.stderr
@@ -46,6 +45,12 @@ def result(tmp_path_factory: pytest.TempPathFactory) -> dict:
     r["exit_code"] = code
     r["run_dir"] = str(out)
     return r
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The coarse run's check (checks.json)."""
+    return _checked_run(tmp_path_factory.mktemp("dupuit") / "run", "cases/dupuit_dam.toml")
 
 
 def test_discharge_within_three_percent(result: dict) -> None:
@@ -126,15 +131,8 @@ def test_the_check_needs_one_darcy_zone_on_the_floor() -> None:
 def dry_result(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The check of cases/dupuit_dam_dry.toml (no downstream reservoir: h2 -> a film on
     the floor) at the same coarse resolution."""
-    out = tmp_path_factory.mktemp("dupuit_dry") / "run"
-    cmd = [sys.executable, "-m", "gimp_par", "cases/dupuit_dam_dry.toml", "--out", str(out),
-           "--quiet", *COARSE]
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
-    assert res.returncode == 0, res.stderr
-    r = json.loads((out / "checks.json").read_text()) if checks.main(
-        ["dupuit_dam", str(out)]) == 0 else {}
-    return r
+    return _checked_run(tmp_path_factory.mktemp("dupuit_dry") / "run",
+                        "cases/dupuit_dam_dry.toml")
 
 
 def test_dry_floor_discharge_within_three_percent(dry_result: dict) -> None:
@@ -144,7 +142,7 @@ def test_dry_floor_discharge_within_three_percent(dry_result: dict) -> None:
     upstream one sits at its crest. (The outflow's count lags the dam's q by 14% in this
     window, by 0.4% over 8-16 s of the case's 16 s: the film takes that long to settle,
     so it is reported, not gated here.)"""
-    assert dry_result, "the check failed"
+    assert dry_result["exit_code"] == 0, "the check failed"
     q, q_d = dry_result["q_m2_s"], dry_result["q_dupuit_m2_s"]
     assert abs(q - q_d) / q_d < 0.03, (q, q_d)
     assert 0.0 < dry_result["h2_m"] < 0.01, dry_result["h2_m"]
