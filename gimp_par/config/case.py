@@ -64,6 +64,90 @@ def _int_ratio(a: float, b: float) -> int | None:
     return n if n >= 1 and abs(r - n) <= 1e-9 * r else None
 
 
+Point = tuple[float, float]
+
+
+def _signed_area(pts: Sequence[Point]) -> float:
+    """The shoelace area (m^2) of a polygon: positive if its vertices run
+    counter-clockwise."""
+    return 0.5 * sum(x0 * y1 - x1 * y0
+                     for (x0, y0), (x1, y1) in zip(pts, [*pts[1:], pts[0]], strict=True))
+
+
+def _clip_convex(subject: Sequence[Point], clip: Sequence[Point]) -> list[Point]:
+    """The part of the polygon `subject` inside the convex counter-clockwise polygon
+    `clip` (Sutherland-Hodgman)."""
+    out = list(subject)
+    for (ax, ay), (bx, by) in zip(clip, [*clip[1:], clip[0]], strict=True):
+        if not out:
+            break
+        pts, out = out, []
+
+        def side(p: Point, ax: float = ax, ay: float = ay, bx: float = bx,
+                 by: float = by) -> float:
+            return (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax)
+
+        for p, q in zip(pts, [*pts[1:], pts[0]], strict=True):
+            sp, sq = side(p), side(q)
+            if sp >= 0.0:
+                out.append(p)
+            if (sp >= 0.0) != (sq >= 0.0):
+                t = sp / (sp - sq)
+                out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
+    return out
+
+
+def _rectangle(x0: float, x1: float, y0: float, y1: float) -> list[Point]:
+    return [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+
+
+def _zone_shape(z: dict[str, Any], where: str, width: float, height: float, tol: float
+                ) -> tuple[tuple[float, float, float, float], tuple[Point, ...]]:
+    """A [[porous]] zone's bounding rectangle (x0, x1, y0, y1) and its polygon
+    (counter-clockwise; () for a rectangle), checked: x and y, or a convex polygon of
+    positive area, inside the tank `width` x `height` (m, to `tol`)."""
+    poly, xr, yr = z.get("polygon"), z.get("x"), z.get("y")
+    if poly is not None:
+        if xr is not None or yr is not None:
+            raise CaseError(f"{where}.polygon", [list(p) for p in poly],
+                            "give either polygon or x and y (a rectangle), not both")
+        pts = list(poly)
+        area = _signed_area(pts)
+        flipped = area < 0.0  # clockwise as given: the kernels take counter-clockwise
+        if flipped:
+            pts.reverse()
+            area = -area
+        xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+        size = max(max(xs) - min(xs), max(ys) - min(ys))
+        shown = [list(p) for p in poly]
+        if area <= tol * size:
+            raise CaseError(f"{where}.polygon", shown, "must have a positive area (its "
+                            "vertices lie on a line)")
+        for k in range(len(pts)):
+            (ax, ay), (bx, by), (cx, cy) = pts[k - 1], pts[k], pts[(k + 1) % len(pts)]
+            if (bx - ax) * (cy - by) - (by - ay) * (cx - bx) < -tol * size:
+                vertex = (len(pts) - 1 - k if flipped else k) + 1
+                raise CaseError(f"{where}.polygon", shown, "must be convex (it turns the "
+                                f"other way at vertex {vertex}); split a concave zone into "
+                                "convex ones")
+        for k, (x, y) in enumerate(poly):
+            if not (-tol <= x <= width + tol and -tol <= y <= height + tol):
+                raise CaseError(f"{where}.polygon", shown, f"vertex {k + 1} ({x!r}, {y!r}) "
+                                f"must lie inside the tank, 0 <= x <= tank.width = {width!r}, "
+                                f"0 <= y <= tank.height = {height!r}")
+        return (min(xs), max(xs), min(ys), max(ys)), tuple(pts)
+    if xr is None or yr is None:
+        raise CaseError(where, {k: v for k, v in (("x", xr), ("y", yr)) if v is not None},
+                        "needs x and y (a rectangle) or polygon (its vertices)")
+    (x0, x1), (y0, y1) = xr, yr
+    for axis, lo, hi, size, name in (("x", x0, x1, width, "width"),
+                                     ("y", y0, y1, height, "height")):
+        if lo < -tol or hi > size + tol:
+            raise CaseError(f"{where}.{axis}", [lo, hi], "must lie inside the tank, "
+                            f"0 <= {axis}0 < {axis}1 <= tank.{name} = {size!r}")
+    return (x0, x1, y0, y1), ()
+
+
 def _porous_zones(zones: list[dict[str, Any]], width: float, height: float, tol: float,
                   obstacles: Sequence[Obstacle], rho: float,
                   mu: float) -> tuple[PorousZone, ...]:
@@ -75,19 +159,24 @@ def _porous_zones(zones: list[dict[str, Any]], width: float, height: float, tol:
     nu = mu / rho
     for i, z in enumerate(zones):
         where = f"porous[{i}]"
-        (x0, x1), (y0, y1) = z["x"], z["y"]
-        for axis, lo, hi, size, name in (("x", x0, x1, width, "width"),
-                                         ("y", y0, y1, height, "height")):
-            if lo < -tol or hi > size + tol:
-                raise CaseError(f"{where}.{axis}", [lo, hi], "must lie inside the tank, "
-                                f"0 <= {axis}0 < {axis}1 <= tank.{name} = {size!r}")
-        others = [(f"porous[{j}]", o.x0, o.x1, o.y0, o.y1) for j, o in enumerate(out)]
-        others += [(f"obstacles[{j}]", o.x0, o.x1, o.y0, o.y1) for j, o in enumerate(obstacles)]
-        for other, ox0, ox1, oy0, oy1 in others:
-            if min(x1, ox1) - max(x0, ox0) > tol and min(y1, oy1) - max(y0, oy0) > tol:
-                raise CaseError(where, {"x": [x0, x1], "y": [y0, y1]}, f"overlaps {other} "
-                                f"(x = [{ox0!r}, {ox1!r}], y = [{oy0!r}, {oy1!r}]) with "
-                                "positive area")
+        (x0, x1, y0, y1), polygon = _zone_shape(z, where, width, height, tol)
+        shown: object = ({"polygon": [list(p) for p in z["polygon"]]} if polygon
+                         else {"x": [x0, x1], "y": [y0, y1]})
+        others = [(f"porous[{j}]", o.x0, o.x1, o.y0, o.y1, o.polygon)
+                  for j, o in enumerate(out)]
+        others += [(f"obstacles[{j}]", o.x0, o.x1, o.y0, o.y1, ())
+                   for j, o in enumerate(obstacles)]
+        for other, ox0, ox1, oy0, oy1, opoly in others:
+            if not (min(x1, ox1) - max(x0, ox0) > tol and min(y1, oy1) - max(y0, oy0) > tol):
+                continue
+            if polygon or opoly:  # the bounding boxes overlap: the shapes themselves?
+                common = _clip_convex(polygon or _rectangle(x0, x1, y0, y1),
+                                      opoly or _rectangle(ox0, ox1, oy0, oy1))
+                if len(common) < 3 or _signed_area(common) <= tol * max(x1 - x0, y1 - y0):
+                    continue
+            what = (f"its polygon {[list(p) for p in opoly]}" if opoly else
+                    f"x = [{ox0!r}, {ox1!r}], y = [{oy0!r}, {oy1!r}]")
+            raise CaseError(where, shown, f"overlaps {other} ({what}) with positive area")
         closure = POROUS_CLOSURES[str(z["closure"])]
         given = {k: float(z[k]) for k in POROUS_COEFFICIENTS if z[k] is not None}
         optional = ", ".join(k for k, _ in closure.optional)
@@ -119,7 +208,7 @@ def _porous_zones(zones: list[dict[str, Any]], width: float, height: float, tol:
                             "added_mass must be finite floats): check these values")
         linear, quadratic, added_mass = coefficients
         out.append(PorousZone(x0, x1, y0, y1, n, closure.name, linear, quadratic, added_mass,
-                              given.get("d50", 0.0)))
+                              given.get("d50", 0.0), polygon))
     return tuple(out)
 
 

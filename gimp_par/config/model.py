@@ -154,9 +154,15 @@ class Obstacle:
     j1: int
 
 
+# the most vertices a porous zone's polygon may have (the kernels' zone rows hold them)
+MAX_POLYGON_VERTICES = 16
+
+
 @dataclass(frozen=True, slots=True)
 class PorousZone:
-    """A rectangle [x0, x1] x [y0, y1] (m) of rigid porous material of porosity n.
+    """A zone of rigid porous material of porosity n: the rectangle [x0, x1] x [y0, y1]
+    (m), or the convex polygon `polygon` (its vertices, counter-clockwise, m), whose
+    bounding rectangle x0 ... y1 then is.
 
     The resistance per unit fluid mass is `linear U + quadratic |U| U` (m/s^2), U the
     Darcy (superficial) velocity n u, u the pore velocity the particles carry; the
@@ -172,6 +178,7 @@ class PorousZone:
     quadratic: float  # b (1/m)
     added_mass: float  # C_m (dimensionless)
     d50: float = 0.0  # m (0: not given)
+    polygon: tuple[tuple[float, float], ...] = ()  # () = the rectangle
 
 
 # (n, nu, the closure's coefficients by key) -> (linear 1/s, quadratic 1/m, added mass)

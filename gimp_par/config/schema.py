@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gimp_par.config.model import POROUS_CLOSURES, SIDES, WALL_TYPES
+from gimp_par.config.model import MAX_POLYGON_VERTICES, POROUS_CLOSURES, SIDES, WALL_TYPES
 from gimp_par.config.presets import PRESETS
 from gimp_par.config.pressure_solvers import AUTO, CHOICES, DIRECT, GAMG
 from gimp_par.errors import CaseError
@@ -106,6 +106,21 @@ def _to_quad(v: object) -> tuple[float, float, float, float]:
     return a, b, c, d
 
 
+def _to_polygon(v: object) -> tuple[tuple[float, float], ...]:
+    if not isinstance(v, list):
+        raise _BadType(f"got {describe(v)}")
+    if not 3 <= len(v) <= MAX_POLYGON_VERTICES:
+        raise _BadType(f"got {len(v)} vertices: a polygon needs 3 to "
+                       f"{MAX_POLYGON_VERTICES} [x, y] pairs")
+    out = []
+    for k, xy in enumerate(v):
+        try:
+            out.append(_to_pair(xy))
+        except _BadType as e:
+            raise _BadType(f"vertex {k + 1}: {e.reason}") from None
+    return tuple(out)
+
+
 def _to_str(v: object) -> str:
     if not isinstance(v, str):
         raise _BadType(f"got {describe(v)}")
@@ -136,6 +151,7 @@ FLOAT = Kind("float", _to_float)
 INT = Kind("int", _to_int)
 PAIR = Kind("[float, float]", _to_pair)
 QUAD = Kind("[float, float, float, float]", _to_quad)
+POLYGON = Kind("[[float, float], ...]", _to_polygon)
 STR = Kind("string", _to_str)
 BOOL = Kind("bool", _to_bool)
 OPTION = Kind("string, int, float or bool", _to_option)
@@ -438,14 +454,19 @@ SCHEMA: tuple[Table, ...] = (
           "(0 at n = 1), `quadratic = 0`. \"darcy-forchheimer\" (explicit): `linear = nu / "
           "permeability`, `quadratic = forchheimer`. A coefficient key the closure does "
           "not take is an error, and every closure needs `fluid.viscosity > 0` (its linear "
-          "term). Zones lie inside the tank at any position (their sides need not lie on "
-          "cell faces), must not overlap each other or an obstacle with positive area, and "
-          "may overlap fluid blocks (water inside the material). Messages number zones "
+          "term). Zones are rectangles (`x`, `y`) or convex polygons (`polygon`), inside "
+          "the tank at any position (their sides need not lie on cell faces); they must not "
+          "overlap each other or an obstacle with positive area, and may overlap fluid "
+          "blocks (water inside the material). Messages number zones "
           "from 0 (`porous[0]`).", (
-        Key("x", PAIR, REQUIRED, "`[x0, x1]`: the zone's x range.", "m", INCREASING,
-            note="inside [0, tank.width], any position"),
-        Key("y", PAIR, REQUIRED, "`[y0, y1]`: the zone's y range.", "m", INCREASING,
-            note="inside [0, tank.height], any position"),
+        Key("x", PAIR, None, "`[x0, x1]`: a rectangular zone's x range (with `y`; or give "
+            "`polygon`).", "m", INCREASING, note="inside [0, tank.width], any position"),
+        Key("y", PAIR, None, "`[y0, y1]`: a rectangular zone's y range (with `x`).", "m",
+            INCREASING, note="inside [0, tank.height], any position"),
+        Key("polygon", POLYGON, None, "The vertices `[[x, y], ...]` of a convex polygonal "
+            "zone (a trapezoidal dam or mound; 3 to "
+            f"{MAX_POLYGON_VERTICES} vertices in either order), instead of `x` and `y`.",
+            "m", note="convex, of positive area, inside the tank"),
         Key("porosity", FLOAT, REQUIRED, "Porosity `n`: the share of the zone's volume "
             "the fluid may fill (1 = no material).", check=interval(0.0, 1.0, lo_open=True)),
         Key("closure", STR, REQUIRED, "The resistance closure (the table's text gives "

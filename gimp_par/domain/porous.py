@@ -18,10 +18,14 @@ from gimp_par.kernels import porous as kp
 
 def zone_array(zones: Sequence[object]) -> np.ndarray:
     """The zones as rows (x0, x1, y0, y1 m, porosity, linear 1/s, quadratic 1/m, added
-    mass) for the kernels (kernels/porous.py, Z_*)."""
+    mass, number of polygon vertices, the vertices) for the kernels (kernels/porous.py,
+    Z_*)."""
     rows = np.zeros((len(zones), kp.N_ZONE_FIELDS))
     for k, z in enumerate(zones):
-        rows[k] = (z.x0, z.x1, z.y0, z.y1, z.porosity, z.linear, z.quadratic, z.added_mass)
+        rows[k, :kp.Z_NV] = (z.x0, z.x1, z.y0, z.y1, z.porosity, z.linear, z.quadratic,
+                             z.added_mass)
+        rows[k, kp.Z_NV] = len(z.polygon)
+        rows[k, kp.Z_VERTICES:kp.Z_VERTICES + 2 * len(z.polygon)] = np.ravel(z.polygon)
     return rows
 
 

@@ -31,6 +31,7 @@ import math
 import numba as nb
 import numpy as np
 
+from gimp_par.config.model import MAX_POLYGON_VERTICES
 from gimp_par.kernels.boundary import PRESCRIBED, BoundaryArrays
 from gimp_par.kernels.gimp import F_MU, F_MV, F_PU, F_PV, S_UNEW, S_VNEW
 from gimp_par.kernels.poisson import (
@@ -49,9 +50,12 @@ from gimp_par.kernels.poisson import (
 # (porosity, linear A 1/s, quadratic B 1/m, added mass C), then the cell's porosity
 P_NU, P_AU, P_BU, P_CU, P_NV, P_AV, P_BV, P_CV, P_NC = range(9)
 N_POROUS_FIELDS = 9
-# columns of a zone row: rectangle (m), porosity, a (1/s), b (1/m), added mass
-Z_X0, Z_X1, Z_Y0, Z_Y1, Z_N, Z_A, Z_B, Z_C = range(8)
-N_ZONE_FIELDS = 8
+# columns of a zone row: its bounding rectangle (m), porosity, a (1/s), b (1/m), added
+# mass, the number of its polygon's vertices (0: the zone is the rectangle), then the
+# vertices x_0, y_0, x_1, y_1, ... (m, counter-clockwise)
+Z_X0, Z_X1, Z_Y0, Z_Y1, Z_N, Z_A, Z_B, Z_C, Z_NV = range(9)
+Z_VERTICES = 9
+N_ZONE_FIELDS = Z_VERTICES + 2 * MAX_POLYGON_VERTICES
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -253,12 +257,76 @@ def max_flux_divergence(
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
+def _clamped_piece(xa: float, ya: float, xb: float, yb: float, ta: float, tb: float,
+                   x0: float, x1: float) -> float:
+    """The integral of `clamp(x, x0, x1) - x0` dy over the parameters [ta, tb] of the
+    segment (xa, ya) -> (xb, yb), on which the clamp is linear (m^2)."""
+    fa = min(max(xa + ta * (xb - xa), x0), x1) - x0
+    fb = min(max(xa + tb * (xb - xa), x0), x1) - x0
+    return 0.5 * (fa + fb) * (tb - ta) * (yb - ya)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _clamped_x_integral(xa: float, ya: float, xb: float, yb: float, x0: float, x1: float
+                        ) -> float:
+    """The integral of `clamp(x, x0, x1) - x0` dy along the segment (xa, ya) -> (xb, yb)
+    (m^2): x is linear in y along it, and the clamp splits it where x crosses x0, x1."""
+    if yb == ya:
+        return 0.0
+    c0, c1 = 2.0, 2.0  # the crossings inside (0, 1), in order (2: none)
+    if xb != xa:
+        for xc in (x0, x1):
+            t = (xc - xa) / (xb - xa)
+            if 0.0 < t < 1.0:
+                if t < c0:
+                    c0, c1 = t, c0
+                elif t < c1:
+                    c1 = t
+    total = 0.0
+    t_prev = 0.0
+    for t in (c0, c1, 1.0):
+        if t > 1.0:
+            continue
+        total += _clamped_piece(xa, ya, xb, yb, t_prev, t, x0, x1)
+        t_prev = t
+    return total
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def polygon_box_area(zones: np.ndarray, z: int, x0: float, x1: float, y0: float, y1: float
+                     ) -> float:
+    """The area (m^2) of zone z's polygon (counter-clockwise, any simple polygon) inside
+    the box [x0, x1] x [y0, y1]: by Green's theorem, the sum over its edges, each cut to
+    the strip y0 <= y <= y1, of the integral of clamp(x, x0, x1) - x0 dy (exact, no
+    clipping arrays)."""
+    nv = int(zones[z, Z_NV])
+    area = 0.0
+    for e in range(nv):
+        f = (e + 1) % nv
+        xa, ya = zones[z, Z_VERTICES + 2 * e], zones[z, Z_VERTICES + 2 * e + 1]
+        xb, yb = zones[z, Z_VERTICES + 2 * f], zones[z, Z_VERTICES + 2 * f + 1]
+        if ya == yb:
+            continue
+        # the part of the edge within y0 <= y <= y1
+        ta = (y0 - ya) / (yb - ya)
+        tb = (y1 - ya) / (yb - ya)
+        t0, t1 = (ta, tb) if ta < tb else (tb, ta)
+        t0 = max(t0, 0.0)
+        t1 = min(t1, 1.0)
+        if t1 <= t0:
+            continue
+        area += _clamped_x_integral(xa + t0 * (xb - xa), ya + t0 * (yb - ya),
+                                    xa + t1 * (xb - xa), ya + t1 * (yb - ya), x0, x1)
+    return area
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def box_moments(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
                 ) -> tuple[float, float, float, float]:
     """Area means over the box [x0, x1] x [y0, y1] (m) of n, a (1/s), b (1/m) and
-    (1 + C) / n over the zones (rows of N_ZONE_FIELDS; outside them clear fluid: n = 1,
-    a = b = C = 0). Means, so that a box made of smaller boxes averages theirs. A box
-    of no area is clear."""
+    (1 + C) / n over the zones (rows of N_ZONE_FIELDS, rectangles or polygons; outside
+    them clear fluid: n = 1, a = b = C = 0). Means, so that a box made of smaller boxes
+    averages theirs. A box of no area is clear."""
     area = (x1 - x0) * (y1 - y0)
     if area <= 0.0:
         return 1.0, 0.0, 0.0, 1.0
@@ -271,7 +339,10 @@ def box_moments(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
         wy = min(y1, zones[z, Z_Y1]) - max(y0, zones[z, Z_Y0])
         if wx <= 0.0 or wy <= 0.0:
             continue
-        phi = wx * wy / area
+        if zones[z, Z_NV] > 0.0:
+            phi = polygon_box_area(zones, z, x0, x1, y0, y1) / area
+        else:
+            phi = wx * wy / area
         nz = zones[z, Z_N]
         n += phi * (nz - 1.0)
         a += phi * zones[z, Z_A]

@@ -470,6 +470,9 @@ def porous_falling_head(case: Case, ts: dict[str, np.ndarray]) -> dict[str, Any]
         raise CaseError("porous", len(case.porous), "a falling-head check needs exactly "
                         "one porous zone")
     z = case.porous[0]
+    if z.polygon:
+        raise CaseError("porous[0].polygon", [list(p) for p in z.polygon], "a falling-head "
+                        "check needs a rectangular zone (x, y): the column")
     if z.linear <= 0.0 or z.quadratic != 0.0:
         raise CaseError("porous[0].closure", z.closure, "a falling-head check needs a "
                         "Darcy-only zone (linear > 0, quadratic = 0)")

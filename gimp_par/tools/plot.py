@@ -144,7 +144,7 @@ class Painter:
         import matplotlib.pyplot as plt
         from matplotlib.cm import ScalarMappable
         from matplotlib.colors import Normalize
-        from matplotlib.patches import Rectangle
+        from matplotlib.patches import Polygon, Rectangle
 
         w, h = case.tank.width, case.tank.height
         self.dpi = 100
@@ -170,6 +170,10 @@ class Painter:
         for ob in case.obstacles:
             self.ax.add_patch(Rectangle((ob.x0, ob.y0), ob.x1 - ob.x0, ob.y1 - ob.y0,
                                         color="0.6", zorder=3))
+        for z in case.porous:  # shaded over the particles, outlined
+            corners = z.polygon or ((z.x0, z.y0), (z.x1, z.y0), (z.x1, z.y1), (z.x0, z.y1))
+            self.ax.add_patch(Polygon(corners, closed=True, facecolor="tan", alpha=0.3,
+                                      edgecolor="saddlebrown", lw=0.8, zorder=2))
         self.ax.set(xlim=(0, w), ylim=(0, h), xlabel="x (m)", ylabel="y (m)", aspect="equal")
         self.ax.spines[:].set_visible(False)  # the walls are the outline
         self.title = self.ax.set_title("")

@@ -143,6 +143,10 @@ def dam_zone(case: Case) -> PorousZone:
                         "porous zone (the dam)")
     z = case.porous[0]
     h = case.grid.cell_size
+    if z.polygon:
+        raise CaseError("porous[0].polygon", [list(p) for p in z.polygon], "a Dupuit dam "
+                        "check needs a rectangular zone (x, y): Dupuit's discharge is the "
+                        "rectangular dam's")
     if z.linear <= 0.0 or z.quadratic != 0.0:
         raise CaseError("porous[0].closure", z.closure, "a Dupuit dam check needs a "
                         "Darcy-only zone (linear > 0, quadratic = 0)")

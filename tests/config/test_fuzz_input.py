@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from gimp_par.config.case import apply_overrides, parse_case
 from gimp_par.config.model import Case
-from gimp_par.config.schema import BOOL, FLOAT, INT, PAIR, QUAD, SCHEMA, STR, Kind
+from gimp_par.config.schema import BOOL, FLOAT, INT, PAIR, POLYGON, QUAD, SCHEMA, STR, Kind
 from gimp_par.errors import CaseError
 
 # no MPI here: nothing depends on the rank count, so one rank runs it
@@ -154,6 +154,11 @@ BAD_VALUES = {
            ('[1.0, "a"]', "element 2 is a string"), ("0.5", "got a float")],
     QUAD: [("[0.0, 0.0, 0.0, nan]", "element 4 must be finite, got nan"),
            ("[0.0, 0.0]", "got an array of 2, not 4 numbers")],
+    POLYGON: [("[[0.0, 0.0], [1.0, nan], [0.0, 1.0]]",
+               "vertex 2: element 2 must be finite, got nan"),
+              ("[[0.0, 0.0], [1.0, 0.0]]", "got 2 vertices: a polygon needs 3 to 16"),
+              ('"a"', "got a string"), ("[[0.0, 0.0], [1.0], [0.0, 1.0]]",
+                                        "vertex 2: got an array of 1, not 2 numbers")],
     INT: [("1.5", "got a float (1.5)"), ('"3"', "got a string"), ("nan", "got a float")],
     BOOL: [("1", "got an int"), ('"yes"', "got a string")],
     STR: [("1", "got an int"), ("[1]", "got an array of 1")],

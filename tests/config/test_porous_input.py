@@ -59,6 +59,12 @@ def zone(closure: str, coefficients: str, x: str = "[0.1, 0.2]", y: str = "[0.0,
             + coefficients)
 
 
+def polygon_zone(polygon: str, coefficients: str = "d50 = 0.01\n", extra: str = "") -> str:
+    """One [[porous]] table of closure "ergun" with the TOML `polygon` (and `extra` lines)."""
+    return (f'[[porous]]\npolygon = {polygon}\nporosity = 0.4\nclosure = "ergun"\n'
+            + extra + coefficients)
+
+
 JENSEN = zone("jensen", "d50 = 0.0159\nalpha = 500\nbeta = 2\nkc = 128\ngamma_p = 0.34\n")
 # a valid zone of each closure
 VALID = {
@@ -159,6 +165,22 @@ def test_zones_may_hold_water_touch_each_other_and_obstacles() -> None:
     assert isinstance(zs, tuple) and all(isinstance(z, PorousZone) for z in zs)
 
 
+def test_a_polygon_zone_is_stored_counter_clockwise_with_its_bounding_rectangle() -> None:
+    """Vertices given clockwise are stored counter-clockwise (the kernels' Green's theorem
+    needs one orientation); x0 ... y1 is the polygon's bounding rectangle. A triangle
+    whose bounding rectangle overlaps the obstacle's, but not the triangle itself, is
+    accepted, as is a polygon sharing a side with a rectangular zone."""
+    (z,) = porous(polygon_zone("[[0.04, 0.0], [0.1, 0.06], [0.16, 0.0]]"))  # clockwise
+    assert z.polygon == ((0.16, 0.0), (0.1, 0.06), (0.04, 0.0))
+    assert (z.x0, z.x1, z.y0, z.y1) == (0.04, 0.16, 0.0, 0.06)
+    (_, z) = porous(zone("ergun", "d50 = 0.01\n", x="[0.0, 0.02]", y="[0.0, 0.02]")
+                    + polygon_zone("[[0.0, 0.1], [0.04, 0.1], [0.04, 0.06]]"))
+    assert z.polygon == ((0.04, 0.06), (0.04, 0.1), (0.0, 0.1))  # x + y >= 0.1: the
+    # obstacle's corner (0.02, 0.08) lies on its hypotenuse
+    zs = porous(JENSEN + polygon_zone("[[0.05, 0.0], [0.1, 0.0], [0.1, 0.037]]"))
+    assert [len(z.polygon) for z in zs] == [0, 3]
+
+
 def test_the_zone_is_frozen_and_the_case_field_defaults_to_none() -> None:
     (z,) = porous(JENSEN)
     with pytest.raises(AttributeError):
@@ -171,8 +193,8 @@ def test_schema_and_closures_agree() -> None:
     """Every coefficient key of a closure is a key of [[porous]] and vice versa; every
     closure's name is a choice of `closure`."""
     keys = [k.name for k in TABLES["porous"].keys]
-    assert keys[:4] == ["x", "y", "porosity", "closure"]
-    assert sorted(keys[4:]) == sorted(POROUS_COEFFICIENTS)
+    assert keys[:5] == ["x", "y", "polygon", "porosity", "closure"]
+    assert sorted(keys[5:]) == sorted(POROUS_COEFFICIENTS)
     closure = next(k for k in TABLES["porous"].keys if k.name == "closure")
     assert all(closure.check.ok(name) for name in POROUS_CLOSURES)
     assert "d50" in POROUS_CLOSURES["jensen"].required
@@ -244,6 +266,30 @@ BAD = [
      'the resistance coefficients of closure "jensen" overflow'),
     ((VALID["darcy-forchheimer"], ("porous[0].permeability=1e-320",)), "porous[0]",
      'the resistance coefficients of closure "darcy-forchheimer" overflow'),
+    # polygons
+    (polygon_zone("[[0.05, 0.0], [0.15, 0.0], [0.1, 0.03]]", extra="x = [0.0, 0.1]\n"),
+     "porous[0].polygon", "give either polygon or x and y (a rectangle), not both"),
+    ('[[porous]]\nporosity = 0.4\nclosure = "ergun"\nd50 = 0.01\ny = [0.0, 0.01]\n',
+     "porous[0]", "needs x and y (a rectangle) or polygon (its vertices)"),
+    (polygon_zone("[[0.05, 0.0], [0.15, 0.0], [0.1, 0.01], [0.1, 0.04]]"),
+     "porous[0].polygon", "must be convex (it turns the other way at vertex 3); split a "
+     "concave zone into convex ones"),
+    (polygon_zone("[[0.05, 0.0], [0.1, 0.01], [0.15, 0.02]]"), "porous[0].polygon",
+     "must have a positive area (its vertices lie on a line)"),
+    (polygon_zone("[[0.05, 0.0], [0.25, 0.0], [0.1, 0.03]]"), "porous[0].polygon",
+     "vertex 2 (0.25, 0.0) must lie inside the tank, 0 <= x <= tank.width = 0.2"),
+    (JENSEN + polygon_zone("[[0.05, 0.0], [0.12, 0.0], [0.05, 0.03]]"), "porous[1]",
+     "overlaps porous[0] (x = [0.1, 0.2], y = [0.0, 0.037]) with positive area"),
+    (polygon_zone("[[0.0, 0.05], [0.03, 0.05], [0.0, 0.09]]"), "porous[0]",
+     "overlaps obstacles[0] (x = [0.0, 0.02], y = [0.06, 0.08]) with positive area"),
+    (polygon_zone("[[0.1, 0.0], [0.2, 0.0], [0.2, 0.05]]")
+     + polygon_zone("[[0.12, 0.0], [0.2, 0.02], [0.2, 0.09]]"), "porous[1]",
+     "overlaps porous[0] (its polygon [[0.1, 0.0], [0.2, 0.0], [0.2, 0.05]])"),
+    (polygon_zone("[[0.05, 0.0], [0.15, 0.0]]"), "porous[0].polygon",
+     "got 2 vertices: a polygon needs 3 to 16 [x, y] pairs"),
+    (polygon_zone("[[0.05, 0.0], [0.15, nan], [0.1, 0.03]]"), "porous[0].polygon",
+     "vertex 2: element 2 must be finite, got nan"),
+    (polygon_zone("[0.05, 0.0, 0.15]"), "porous[0].polygon", "vertex 1: got a float"),
 ]
 BAD += [((VALID[name], ("fluid.viscosity=0",)), "porous[0].closure",
          "the closure needs the fluid's viscosity")

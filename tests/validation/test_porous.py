@@ -73,8 +73,7 @@ viscosity = 1.0e-3
 x = [0.0, 0.2]
 y = [0.0, 0.2]
 [[porous]]
-x = [0.063, 0.137]
-y = [0.0, {top}]
+{shape}
 porosity = 0.4
 closure = "darcy-forchheimer"
 permeability = 1.0e-8
@@ -88,9 +87,28 @@ timeseries_interval = 0.05
 """
 
 
-@pytest.mark.parametrize("top", [0.3, 0.123], ids=["through_surface", "submerged"])
-def test_still_water_across_zone_edges(comm: MPI.Comm, top: float) -> None:
-    case = parse_case(STILL.format(top=top))
+# the zone: rectangles through the surface and submerged, and polygons whose sloped
+# sides cut the cells and the particle lattice anywhere (a triangle through the surface,
+# a submerged trapezoid, a dam's cross-section)
+SHAPES = {
+    "through_surface": "x = [0.063, 0.137]\ny = [0.0, 0.3]",
+    "submerged": "x = [0.063, 0.137]\ny = [0.0, 0.123]",
+    "triangle_through_surface": "polygon = [[0.02, 0.0], [0.18, 0.0], [0.1, 0.3]]",
+    "trapezoid_submerged": "polygon = [[0.03, 0.0], [0.17, 0.0], [0.12, 0.123], [0.08, 0.123]]",
+}
+
+
+# where a zone's sloped side crosses the free surface, the top row of particles beside it
+# drifts towards the zone: 1.16e-3 m/s at t = 0.5 s, 0.9e-3 m/s at 1.2 s, 20 times the
+# vertical side's (docs/method.md, "Porous media"); strict: a fix makes it fail
+SLOPED_AT_SURFACE = pytest.mark.xfail(strict=True, reason="a sloped zone side at the free "
+                                      "surface drifts the top row by about 1e-3 m/s")
+
+
+@pytest.mark.parametrize("shape", [pytest.param(s, marks=SLOPED_AT_SURFACE)
+                                   if s == "triangle_through_surface" else s for s in SHAPES])
+def test_still_water_across_zone_edges(comm: MPI.Comm, shape: str) -> None:
+    case = parse_case(STILL.format(shape=SHAPES[shape]))
     out = Rows()
     sim = Simulation(case, comm, out)
     assert "porous media (1 zone: darcy-forchheimer)" in sim.modelled_terms()[0]
@@ -122,3 +140,20 @@ def test_falling_head_drains_at_darcys_rate(comm: MPI.Comm) -> None:
     r = checks.porous_falling_head(case, ts)
     assert r["K_over_L_per_s"] == pytest.approx(G * K / NU / 0.1)
     assert r["figures"]["rate_error"][0] < 0.015, r
+
+
+def test_the_rectangle_checks_refuse_a_polygonal_zone() -> None:
+    """The falling head's column and Dupuit's dam are rectangles: a polygonal zone gets
+    one line naming porous[0].polygon, before anything is read."""
+    from gimp_par.errors import CaseError
+    from gimp_par.tools import seepage
+
+    text = STILL.format(shape="polygon = [[0.02, 0.0], [0.18, 0.0], [0.1, 0.3]]").replace(
+        "forchheimer = 1000.0\n", "")
+    case = parse_case(text)
+    for check in (lambda: checks.porous_falling_head(case, {}),
+                  lambda: seepage.dam_zone(case)):
+        with pytest.raises(CaseError) as info:
+            check()
+        assert info.value.key == "porous[0].polygon"
+        assert "needs a rectangular zone" in str(info.value) and "\n" not in str(info.value)
