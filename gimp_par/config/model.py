@@ -154,7 +154,7 @@ class Obstacle:
     j1: int
 
 
-# the most vertices a porous zone's polygon may have (the kernels' zone rows hold them)
+# the most vertices a porous zone's polygon may have
 MAX_POLYGON_VERTICES = 16
 
 

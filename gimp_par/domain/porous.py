@@ -20,7 +20,8 @@ def zone_array(zones: Sequence[object]) -> np.ndarray:
     """The zones as rows (x0, x1, y0, y1 m, porosity, linear 1/s, quadratic 1/m, added
     mass, number of polygon vertices, the vertices) for the kernels (kernels/porous.py,
     Z_*)."""
-    rows = np.zeros((len(zones), kp.N_ZONE_FIELDS))
+    vertices = max((len(z.polygon) for z in zones), default=0)
+    rows = np.zeros((len(zones), kp.Z_VERTICES + 2 * vertices))
     for k, z in enumerate(zones):
         rows[k, :kp.Z_NV] = (z.x0, z.x1, z.y0, z.y1, z.porosity, z.linear, z.quadratic,
                              z.added_mass)

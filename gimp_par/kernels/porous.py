@@ -31,7 +31,6 @@ import math
 import numba as nb
 import numpy as np
 
-from gimp_par.config.model import MAX_POLYGON_VERTICES
 from gimp_par.kernels.boundary import PRESCRIBED, BoundaryArrays
 from gimp_par.kernels.gimp import F_MU, F_MV, F_PU, F_PV, S_UNEW, S_VNEW
 from gimp_par.kernels.poisson import (
@@ -51,11 +50,11 @@ from gimp_par.kernels.poisson import (
 P_NU, P_AU, P_BU, P_CU, P_NV, P_AV, P_BV, P_CV, P_NC = range(9)
 N_POROUS_FIELDS = 9
 # columns of a zone row: its bounding rectangle (m), porosity, a (1/s), b (1/m), added
-# mass, the number of its polygon's vertices (0: the zone is the rectangle), then the
-# vertices x_0, y_0, x_1, y_1, ... (m, counter-clockwise)
+# mass, the number of its polygon's vertices (0: the zone is the rectangle), then from
+# Z_VERTICES the vertices x_0, y_0, x_1, y_1, ... (m, counter-clockwise; the rows are as
+# wide as the zones' largest polygon needs)
 Z_X0, Z_X1, Z_Y0, Z_Y1, Z_N, Z_A, Z_B, Z_C, Z_NV = range(9)
 Z_VERTICES = 9
-N_ZONE_FIELDS = Z_VERTICES + 2 * MAX_POLYGON_VERTICES
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -324,7 +323,7 @@ def polygon_box_area(zones: np.ndarray, z: int, x0: float, x1: float, y0: float,
 def box_moments(zones: np.ndarray, x0: float, x1: float, y0: float, y1: float
                 ) -> tuple[float, float, float, float]:
     """Area means over the box [x0, x1] x [y0, y1] (m) of n, a (1/s), b (1/m) and
-    (1 + C) / n over the zones (rows of N_ZONE_FIELDS, rectangles or polygons; outside
+    (1 + C) / n over the zones (rows from Z_X0, rectangles or polygons; outside
     them clear fluid: n = 1, a = b = C = 0). Means, so that a box made of smaller boxes
     averages theirs. A box of no area is clear."""
     area = (x1 - x0) * (y1 - y0)
