@@ -10,6 +10,9 @@
 # apt on 2026-12-18, PETSc's build most of it (371-491 s); apt adds about a minute.
 # A second run finds everything in place and takes seconds; pip's wheel cache makes a
 # re-install on the same machine fast too. Versions come from scripts/constraints.txt.
+# Not Debian's python3-petsc4py & co. (3.18, too old, and all on OpenMPI; README): they
+# pull in openmpi-bin, which switches the mpi/mpirun alternatives (plain `mpiexec`) to
+# OpenMPI (priority 50 against MPICH's 40); gimp_par's scripts call mpiexec.mpich.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 venv=${GIMP_PAR_VENV:-$root/.venv}
