@@ -24,6 +24,10 @@ from gimp_par.run.simulation import Simulation
 
 # the coarse dam break with a band (tests/method/test_band.py's), the hydrostatic tank wider
 # than tall (every rank cut crosses still water), the inflow/outflow channel
+POROUS_POLYGON = POROUS_DAM.replace(
+    "x = [0.125, 0.335]\ny = [0.0, 0.2]",
+    "polygon = [[0.105, 0.0], [0.355, 0.0], [0.26, 0.16], [0.2, 0.16]]")
+assert POROUS_POLYGON != POROUS_DAM
 CASES = {
     "dam_break": (ROOT / "cases/dam_break_cfl.toml",
                   ["grid.cell_size=0.0146", "particles.spacing=0.0146",
@@ -59,6 +63,8 @@ beside = [0.1, 0.2]
     # a dam break into a porous zone (Jensen et al.'s crushed rock) that every even split
     # cuts: at x = 0.2 (2 x 1, 2 x 2), x = 0.13 and 0.27 (3 x 1), y = 0.1 (2 x 2)
     "porous_dam": (POROUS_DAM, []),
+    # the same with a trapezoidal zone (a rubble mound) whose sloped sides the splits cut
+    "porous_polygon": (POROUS_POLYGON, []),
 }
 # the time series compared across rank counts: the dam break's with probes in the water
 # and on the left wall, the still tank's on the bottom at a rank border
