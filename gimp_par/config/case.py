@@ -123,13 +123,20 @@ def _zone_shape(z: dict[str, Any], where: str, width: float, height: float, tol:
         if area <= tol * size:
             raise CaseError(f"{where}.polygon", shown, "must have a positive area (its "
                             "vertices lie on a line)")
+        turning = 0.0  # rad: 2 pi for a convex polygon, more if its sides cross
         for k in range(len(pts)):
             (ax, ay), (bx, by), (cx, cy) = pts[k - 1], pts[k], pts[(k + 1) % len(pts)]
-            if (bx - ax) * (cy - by) - (by - ay) * (cx - bx) < -tol * size:
+            cross = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
+            if cross < -tol * size:
                 vertex = (len(pts) - 1 - k if flipped else k) + 1
                 raise CaseError(f"{where}.polygon", shown, "must be convex (it turns the "
                                 f"other way at vertex {vertex}); split a concave zone into "
                                 "convex ones")
+            turning += math.atan2(cross, (bx - ax) * (cx - bx) + (by - ay) * (cy - by))
+        if turning > 2.0 * math.pi + 1e-6:
+            raise CaseError(f"{where}.polygon", shown, "must be convex (its sides cross: it "
+                            f"winds {turning / (2.0 * math.pi):.0f} times round); list the "
+                            "vertices in order round the zone")
         for k, (x, y) in enumerate(poly):
             if not (-tol <= x <= width + tol and -tol <= y <= height + tol):
                 raise CaseError(f"{where}.polygon", shown, f"vertex {k + 1} ({x!r}, {y!r}) "

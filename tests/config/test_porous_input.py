@@ -274,6 +274,8 @@ BAD = [
     (polygon_zone("[[0.05, 0.0], [0.15, 0.0], [0.1, 0.01], [0.1, 0.04]]"),
      "porous[0].polygon", "must be convex (it turns the other way at vertex 3); split a "
      "concave zone into convex ones"),
+    (polygon_zone("[[0.1, 0.09], [0.13, 0.0], [0.05, 0.06], [0.15, 0.06], [0.07, 0.0]]"),
+     "porous[0].polygon", "must be convex (its sides cross: it winds 2 times round)"),
     (polygon_zone("[[0.05, 0.0], [0.1, 0.01], [0.15, 0.02]]"), "porous[0].polygon",
      "must have a positive area (its vertices lie on a line)"),
     (polygon_zone("[[0.05, 0.0], [0.25, 0.0], [0.1, 0.03]]"), "porous[0].polygon",
