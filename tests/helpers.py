@@ -43,6 +43,39 @@ cfl = 0.5
 timeseries_interval = 0.01
 """
 
+# still water 0.2 m deep in a 0.2 x 0.3 m open tank (h = 5 mm, one particle per cell) with
+# one porous zone whose shape lines fill {shape} (tests/validation/test_porous.py,
+# tests/kernels/test_porous_kernels.py)
+POROUS_STILL = """
+name = "porous_still"
+[tank]
+width = 0.2
+height = 0.3
+[tank.walls]
+top = "open"
+[grid]
+cell_size = 0.005
+[particles]
+spacing = 0.005
+[fluid]
+viscosity = 1.0e-3
+[[fluid.blocks]]
+x = [0.0, 0.2]
+y = [0.0, 0.2]
+[[porous]]
+{shape}
+porosity = 0.4
+closure = "darcy-forchheimer"
+permeability = 1.0e-8
+forchheimer = 1000.0
+added_mass = 0.34
+[time]
+cfl = 0.5
+end = 0.6
+[output]
+timeseries_interval = 0.05
+"""
+
 # a dam break into a porous zone (Jensen et al.'s crushed rock) that every even split
 # cuts: at x = 0.2 (2 x 1, 2 x 2), x = 0.13 and 0.27 (3 x 1), y = 0.1 (2 x 2)
 # (tests/run/test_ranks.py, tests/run/test_restart.py)
@@ -79,6 +112,11 @@ cfl = 0.5
 [probes]
 in_zone = [0.2, 0.05]
 """
+# the same with a trapezoidal zone (a rubble mound) whose sloped sides the splits cut
+POROUS_POLYGON = POROUS_DAM.replace(
+    "x = [0.125, 0.335]\ny = [0.0, 0.2]",
+    "polygon = [[0.105, 0.0], [0.355, 0.0], [0.26, 0.16], [0.2, 0.16]]")
+assert POROUS_POLYGON != POROUS_DAM
 
 
 class Rows:

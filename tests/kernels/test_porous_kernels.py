@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import POROUS_STILL
 
 from gimp_par.config.case import _clip_convex, _rectangle, _signed_area, parse_case
 from gimp_par.config.model import PorousZone
@@ -84,26 +85,8 @@ def test_a_sloped_zone_s_solid_volume_on_the_grid_is_the_polygon_s() -> None:
 
 
 def test_the_case_s_polygon_reaches_the_zone_rows() -> None:
-    text = """
-[tank]
-width = 0.2
-height = 0.3
-[grid]
-cell_size = 0.005
-[fluid]
-viscosity = 1.0e-3
-[[fluid.blocks]]
-x = [0.0, 0.2]
-y = [0.0, 0.2]
-[[porous]]
-polygon = [[0.08, 0.123], [0.12, 0.123], [0.17, 0.0], [0.03, 0.0]]
-porosity = 0.4
-closure = "darcy-forchheimer"
-permeability = 1.0e-8
-[time]
-cfl = 0.5
-end = 0.1
-"""
+    text = POROUS_STILL.format(
+        shape="polygon = [[0.08, 0.123], [0.12, 0.123], [0.17, 0.0], [0.03, 0.0]]")
     (z,) = parse_case(text).porous
     rows = zone_array([z])
     assert rows[0, kp.Z_NV] == 4

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from helpers import (
     POROUS_DAM,
+    POROUS_POLYGON,
     ROOT,
     THROUGH,
     advance,
@@ -24,10 +25,6 @@ from gimp_par.run.simulation import Simulation
 
 # the coarse dam break with a band (tests/method/test_band.py's), the hydrostatic tank wider
 # than tall (every rank cut crosses still water), the inflow/outflow channel
-POROUS_POLYGON = POROUS_DAM.replace(
-    "x = [0.125, 0.335]\ny = [0.0, 0.2]",
-    "polygon = [[0.105, 0.0], [0.355, 0.0], [0.26, 0.16], [0.2, 0.16]]")
-assert POROUS_POLYGON != POROUS_DAM
 CASES = {
     "dam_break": (ROOT / "cases/dam_break_cfl.toml",
                   ["grid.cell_size=0.0146", "particles.spacing=0.0146",

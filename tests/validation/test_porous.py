@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import ROOT, Rows
+from helpers import POROUS_STILL, ROOT, Rows
 from mpi4py import MPI
 
 from gimp_par.config.case import load_case, parse_case
@@ -56,35 +56,6 @@ def test_forchheimer_steady_speed(comm: MPI.Comm) -> None:
     assert r["figures"]["steady_speed_error"][0] < 0.01, r
 
 
-STILL = """
-name = "porous_still"
-[tank]
-width = 0.2
-height = 0.3
-[tank.walls]
-top = "open"
-[grid]
-cell_size = 0.005
-[particles]
-spacing = 0.005
-[fluid]
-viscosity = 1.0e-3
-[[fluid.blocks]]
-x = [0.0, 0.2]
-y = [0.0, 0.2]
-[[porous]]
-{shape}
-porosity = 0.4
-closure = "darcy-forchheimer"
-permeability = 1.0e-8
-forchheimer = 1000.0
-added_mass = 0.34
-[time]
-cfl = 0.5
-end = 0.6
-[output]
-timeseries_interval = 0.05
-"""
 
 
 # the zone: rectangles through the surface and submerged, and polygons whose sloped
@@ -108,7 +79,7 @@ SLOPED_AT_SURFACE = pytest.mark.xfail(strict=True, reason="a sloped zone side at
 @pytest.mark.parametrize("shape", [pytest.param(s, marks=SLOPED_AT_SURFACE)
                                    if s == "triangle_through_surface" else s for s in SHAPES])
 def test_still_water_across_zone_edges(comm: MPI.Comm, shape: str) -> None:
-    case = parse_case(STILL.format(shape=SHAPES[shape]))
+    case = parse_case(POROUS_STILL.format(shape=SHAPES[shape]))
     out = Rows()
     sim = Simulation(case, comm, out)
     assert "porous media (1 zone: darcy-forchheimer)" in sim.modelled_terms()[0]
@@ -148,7 +119,7 @@ def test_the_rectangle_checks_refuse_a_polygonal_zone() -> None:
     from gimp_par.errors import CaseError
     from gimp_par.tools import seepage
 
-    text = STILL.format(shape="polygon = [[0.02, 0.0], [0.18, 0.0], [0.1, 0.3]]").replace(
+    text = POROUS_STILL.format(shape="polygon = [[0.02, 0.0], [0.18, 0.0], [0.1, 0.3]]").replace(
         "forchheimer = 1000.0\n", "")
     case = parse_case(text)
     for check in (lambda: checks.porous_falling_head(case, {}),
