@@ -272,13 +272,15 @@ class Grid:
             else:
                 arr[theirs] = r_a
 
-    def reverse_scatter_add(self) -> None:
-        """Add ghost contributions of `p2g_local` to their owners, then refill the ghosts.
+    def reverse_scatter_add(self, acc: np.ndarray | None = None) -> None:
+        """Add ghost contributions of `p2g_local` (or of `acc`, any local ghosted node
+        array (gny, gnx, dof)) to their owners, then refill the ghosts.
 
-        After this, `p2g_local` holds on every owned and ghost node the complete sum over
+        After this, the array holds on every owned and ghost node the complete sum over
         all ranks' particles (the values are identical on every rank that sees the node).
         """
-        acc = self.local_view(self.p2g_local, N_P2G_FIELDS)
+        if acc is None:
+            acc = self.local_view(self.p2g_local, N_P2G_FIELDS)
         self._exchange(acc, reverse=True)
         self._exchange(acc, reverse=False)
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from gimp_par.domain.grid import Grid
 from gimp_par.kernels import porous as kp
+from gimp_par.kernels.gimp import N_P2G_FIELDS
 
 
 def zone_array(zones: Sequence[object]) -> np.ndarray:
@@ -76,6 +77,9 @@ class PorousMedium:
         self.nodes = nodes
         # 1 / D of each face's implicit drag and added mass (kernels/porous.porous_faces)
         self.inv_d = np.ones((gny, gnx, 2))
+        # the water's space on each face as clear water's mass, sum S* m_p / n_p (kg per
+        # unit depth; P2G layout, fields F_MU and F_MV): method/step.water_space
+        self.space = np.zeros((gny, gnx, N_P2G_FIELDS))
 
     def particle_porosity(self, x: np.ndarray, y: np.ndarray, half_width: float
                           ) -> np.ndarray:

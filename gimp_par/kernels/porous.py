@@ -83,14 +83,24 @@ def porous_faces(
     il0: int,
     il1: int,
     inv_d: np.ndarray,
+    space: np.ndarray,
 ) -> None:
     """Rewrite the faces of `poisson.face_velocities` (same local node range; -1: to the
-    end) for the porous medium: the light phase's floor `n_f air_mass` (kg per unit
-    depth), v^n with it, the implicit drag and added mass, and the Darcy form w** = n v**,
-    rho_eff = rho_f D_f / n_f of the projection (module docstring). Clear faces are left
-    as they are. A prescribed face keeps its velocity (w = n v_wall). `inv_d` (gny, gnx,
-    2): 1 / D_f of each rewritten u and v face (the others keep theirs: 1 for clear and
-    prescribed faces), which G2P carries to the particles' SPH impulse.
+    end) for the porous medium: the pore density, v^n with the light phase, the implicit
+    drag and added mass, and the Darcy form w** = n_f v**, rho_eff = rho_f D_f / n_f of
+    the projection (module docstring). Clear faces are left as they are.
+
+    The pore density is `rho_f = max(m_f / n_w, n_w air_mass) / h^2` with `n_w = m_f /
+    space_f` the porosity of the part of the square the water fills (`space` (gny, gnx,
+    N_P2G_FIELDS), fields F_MU, F_MV: sum S* m_p / n_p, kg per unit depth; n_f where
+    there is no water): so `rho_f = space_f / h^2` where there is water, whatever the
+    porosity of the square's dry part. (`m_f / n_f` instead made a half-wet face's
+    density depend on the dry part's porosity where a zone's side crosses the free
+    surface obliquely, and still water beside it moved; docs/method.md.)
+
+    A prescribed face keeps its velocity (w = n v_wall). `inv_d` (gny, gnx, 2): 1 / D_f
+    of each rewritten u and v face (the others keep theirs: 1 for clear and prescribed
+    faces), which G2P carries to the particles' SPH impulse.
 
     The speed |v^n| of a u face takes the mean of the P2G mixture v of its four v faces
     (and conversely), from acc and prev only: the result does not depend on the order or
@@ -115,7 +125,9 @@ def porous_faces(
                 else:
                     m = acc[jl, il, F_MU]
                     incr = faces[jl, il, FA_USTAR] - faces[jl, il, FA_UOLD]
-                    floor = n * air_mass
+                    sp = space[jl, il, F_MU]
+                    n_w = m / sp if sp > 0.0 else n  # the porosity the water fills
+                    floor = n_w * air_mass
                     m_air = floor - m if m < floor else 0.0
                     u_old = (acc[jl, il, F_PU] + m_air * prev[jl, il, S_UNEW]) / (m + m_air)
                     vs = 0.0
@@ -137,7 +149,7 @@ def porous_faces(
                     d = 1.0 + cm + dt * share * (por[jl, il, P_AU] + por[jl, il, P_BU] * speed)
                     faces[jl, il, FA_UOLD] = u_old
                     faces[jl, il, FA_USTAR] = n * ((1.0 + cm) * u_old + incr) / d
-                    faces[jl, il, FA_RHO_U] = (m + m_air) * d / (n * n * h2)
+                    faces[jl, il, FA_RHO_U] = (m + m_air) * d / (n_w * n * h2)
                     inv_d[jl, il, 0] = 1.0 / d
             # ---- v face (i, j)
             if i < nxc and j <= nyc and _porous(por, jl, il, P_NV):
@@ -150,7 +162,9 @@ def porous_faces(
                 else:
                     m = acc[jl, il, F_MV]
                     incr = faces[jl, il, FA_VSTAR] - faces[jl, il, FA_VOLD]
-                    floor = n * air_mass
+                    sp = space[jl, il, F_MV]
+                    n_w = m / sp if sp > 0.0 else n
+                    floor = n_w * air_mass
                     m_air = floor - m if m < floor else 0.0
                     v_old = (acc[jl, il, F_PV] + m_air * prev[jl, il, S_VNEW]) / (m + m_air)
                     us = 0.0
@@ -172,7 +186,7 @@ def porous_faces(
                     d = 1.0 + cm + dt * share * (por[jl, il, P_AV] + por[jl, il, P_BV] * speed)
                     faces[jl, il, FA_VOLD] = v_old
                     faces[jl, il, FA_VSTAR] = n * ((1.0 + cm) * v_old + incr) / d
-                    faces[jl, il, FA_RHO_V] = (m + m_air) * d / (n * n * h2)
+                    faces[jl, il, FA_RHO_V] = (m + m_air) * d / (n_w * n * h2)
                     inv_d[jl, il, 1] = 1.0 / d
 
 

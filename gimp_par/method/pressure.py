@@ -283,7 +283,7 @@ class PressureSolver:
             porous.porous_faces(acc, prev, self.faces, self.porous.nodes, gi0, gj0, g.nxc,
                                 g.nyc, g.h, air_mass, dt, g.boundary, nodes.j0 - gj0,
                                 nodes.j1 - gj0, nodes.i0 - gi0, nodes.i1 - gi0,
-                                self.porous.inv_d)
+                                self.porous.inv_d, self.porous.space)
             self._porous_nodes = nodes
         return self.faces
 

@@ -152,7 +152,29 @@ class Stepper:
                 p.x, p.y, p.u, p.v, p.mass, p.n, g.h, self.half_width, gi0, gj0, g.nxc,
                 g.nyc, acc)
         g.reverse_scatter_add()
+        if self.porous is not None:
+            self.water_space()
         return g.local_view(g.p2g_local, N_P2G_FIELDS), int(bad)
+
+    def water_space(self) -> None:
+        """The space the water's particles fill on each face, as clear water's mass:
+        `sum_p S*_fp m_p / n_p` (kg per unit depth, n_p the porosity of the particle's
+        domain), into `porous.space` (fields F_MU, F_MV; reverse scatter-added like the
+        P2G). The faces' pore density is that over h^2 (kernels/porous.porous_faces)."""
+        assert self.porous is not None
+        g, p = self.grid, self.parts
+        space = self.porous.space
+        space[...] = 0.0
+        n = p.n
+        mass = self.work("space_mass", n)
+        np.divide(p.mass[:n], self.porous.particle_porosity(p.x[:n], p.y[:n],
+                                                           self.half_width), out=mass)
+        still = self.work("zeros", n)
+        still[:] = 0.0
+        gi0, gj0 = g.origin
+        gimp.p2g(p.x, p.y, still, still, mass, n, g.h, self.half_width, gi0, gj0, g.nxc,
+                 g.nyc, space)
+        g.reverse_scatter_add(space)
 
     def free_velocities(self, kick: float) -> np.ndarray:
         """The faces' velocity before the pressure push (m/s; kick in s) into a reusable

@@ -60,24 +60,20 @@ def test_forchheimer_steady_speed(comm: MPI.Comm) -> None:
 
 # the zone: rectangles through the surface and submerged, and polygons whose sloped
 # sides cut the cells and the particle lattice anywhere (a triangle through the surface,
-# a submerged trapezoid, a dam's cross-section)
+# a submerged trapezoid, a dam's cross-section, a zone widening upwards through the
+# surface). Where a sloped side crosses the surface the faces' pore density must be the
+# wet part's (kernels/porous.porous_faces): with the whole square's porosity the top row
+# beside the triangle drifted at 1.16e-3 m/s, beside the widening zone 5.4e-3 m/s.
 SHAPES = {
     "through_surface": "x = [0.063, 0.137]\ny = [0.0, 0.3]",
     "submerged": "x = [0.063, 0.137]\ny = [0.0, 0.123]",
     "triangle_through_surface": "polygon = [[0.02, 0.0], [0.18, 0.0], [0.1, 0.3]]",
     "trapezoid_submerged": "polygon = [[0.03, 0.0], [0.17, 0.0], [0.12, 0.123], [0.08, 0.123]]",
+    "widening_through_surface": "polygon = [[0.07, 0.0], [0.13, 0.0], [0.17, 0.3], [0.03, 0.3]]",
 }
 
 
-# where a zone's sloped side crosses the free surface, the top row of particles beside it
-# drifts towards the zone: 1.16e-3 m/s at t = 0.5 s, 0.9e-3 m/s at 1.2 s, 20 times the
-# vertical side's (docs/method.md, "Porous media"); strict: a fix makes it fail
-SLOPED_AT_SURFACE = pytest.mark.xfail(strict=True, reason="a sloped zone side at the free "
-                                      "surface drifts the top row by about 1e-3 m/s")
-
-
-@pytest.mark.parametrize("shape", [pytest.param(s, marks=SLOPED_AT_SURFACE)
-                                   if s == "triangle_through_surface" else s for s in SHAPES])
+@pytest.mark.parametrize("shape", SHAPES)
 def test_still_water_across_zone_edges(comm: MPI.Comm, shape: str) -> None:
     case = parse_case(POROUS_STILL.format(shape=SHAPES[shape]))
     out = Rows()
