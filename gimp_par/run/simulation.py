@@ -59,6 +59,8 @@ from gimp_par.run.health import HEALTH_SLOTS, HealthSlot
 # its preconditioner from scratch; checkpoints are written only at these steps, so that a
 # restart begins exactly where the continuous run stands (no history elsewhere).
 ALIGN_STEPS = 50
+# Under a CFL step the last END_STEPS steps divide the time left evenly (choose_dt).
+END_STEPS = 10
 # lattice_stability below this (relative eigenvalue; 0 is neutral) counts as unstable
 LATTICE_UNSTABLE = -1e-9
 # The SPH term's step limit is SPH_SAFETY x 2 / omega (2 / omega: the explicit update's
@@ -415,6 +417,13 @@ class Simulation:
                     f"{tc.dt_min:.3e} s (fastest particle {self.loop.max_speed:.3e} m/s, "
                     f"largest particle pressure {self.loop.max_pressure:.3e} Pa)",
                 )
+        if tc.dt is None and math.isfinite(dt) and remaining < END_STEPS * dt:
+            # the last steps share what is left evenly, so that the step shrinks by at
+            # most 1 / END_STEPS towards the end instead of ending on a sliver: the
+            # projection's pressure carries a part set by the step's ratio to the
+            # previous one (a sliver step read 2.5 times the wall pressure of the step
+            # before it in the Lobovsky case; docs/validation.md)
+            dt = remaining / math.ceil(remaining / dt * (1 - 1e-9))
         # land exactly on the end time without a sliver step
         if dt >= remaining * (1 - 1e-12) or remaining - dt < 1e-6 * dt:
             dt = remaining

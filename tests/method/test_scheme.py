@@ -126,6 +126,36 @@ def test_fast_dam_break_needs_no_hand_set_step_cap(comm: MPI.Comm) -> None:
     assert np.all(e <= e[0] + 1e-9 * abs(e[0]))
 
 
+def test_the_last_steps_share_the_time_left_evenly(comm: MPI.Comm) -> None:
+    """Under a CFL step the run ends on time.end without a sliver step: within END_STEPS
+    (10) steps of the end the steps divide what is left evenly, so none is more than 10%
+    below the limit. (Before, 12.05 limits before the end gave 12 full steps and one of
+    0.05: the projection's pressure then jumps with the step's ratio to the one before.)
+    A fixed time.dt keeps its steps."""
+    case = load_case(ROOT / "cases/hydrostatic.toml", ["time.end=1.0"])
+    sim = Simulation(case, comm)
+    limit = sim.choose_dt()  # the state does not change here: neither does the limit
+    sim.loop.t = case.time.end - 12.05 * limit
+    steps = []
+    while sim.loop.t < case.time.end:
+        steps.append(sim.choose_dt())
+        sim.loop.t += steps[-1]
+    sim.destroy()
+    assert sim.loop.t == pytest.approx(case.time.end, abs=1e-15)
+    assert len(steps) == 13, steps
+    assert min(steps) >= 0.9 * limit and max(steps) <= limit, (steps, limit)
+    assert max(steps[3:]) - min(steps[3:]) < 1e-12 * limit, steps
+    fixed = Simulation(load_case(ROOT / "cases/hydrostatic.toml",
+                                 ["time.end=1.0", "time.dt=0.01"]), comm)
+    fixed.loop.t = 1.0 - 0.0305
+    steps = []
+    while fixed.loop.t < 1.0:
+        steps.append(fixed.choose_dt())
+        fixed.loop.t += steps[-1]
+    fixed.destroy()
+    assert steps[:3] == [0.01] * 3 and steps[3] == pytest.approx(5e-4), steps
+
+
 def test_relaxed_sph_limit_blows_up(comm: MPI.Comm, monkeypatch: pytest.MonkeyPatch) -> None:
     """The same run with SPH_SAFETY x 4 and the particle CFL out of the way (time.cfl = 4):
     the explicit SPH term is then unstable and the run stops."""
