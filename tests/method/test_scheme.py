@@ -112,6 +112,34 @@ def test_interior_density_stays_within_one_percent(comm: MPI.Comm, scheme: str) 
         assert worst > 0.01, (dens.min(), dens.max())
 
 
+# the affine P2G's long-run instability (docs/convergence.md, "Not done yet"): strict, so
+# that a fix shows as a failure to update this mark
+AFFINE_LONG_RUN = pytest.mark.xfail(strict=True, reason="with the affine P2G a sloshing "
+                                    "tank compresses and gains kinetic energy after ~3 s")
+
+
+@pytest.mark.parametrize("affine", [pytest.param(True, marks=AFFINE_LONG_RUN), False])
+def test_standing_wave_keeps_its_volume_over_eleven_periods(comm: MPI.Comm, affine: bool
+                                                            ) -> None:
+    """cases/standing_wave.toml at 20 cells of depth for 6 s (11 periods): the interior
+    density stays within 1% of the fluid's and the kinetic energy below the largest of
+    its first period. With the affine P2G (the default) the particles compress (1.019 at
+    4-5 s, 1.055 at 10 s) and the kinetic energy grows (0.064 J at 4-5 s against 0.014 J
+    in the first period); with the constant P2G the wave decays (0.0045 J at 8-9 s) and
+    the density stays at 1.001-1.002."""
+    sim, rows = run_case(comm, "cases/standing_wave.toml",
+                         ["grid.cell_size=0.005", "time.end=6.0", "output.interval=0",
+                          "output.timeseries_interval=0.02",
+                          f"method.affine_p2g={str(affine).lower()}"])
+    sim.destroy()
+    t = np.array([r["time"] for r in rows])
+    ke = np.array([r["kinetic_energy"] for r in rows])
+    dens = np.array([r["interior_density"] for r in rows])
+    period = 0.5288  # linear theory (docs/validation.md)
+    assert np.nanmax(np.abs(dens - 1.0)) <= 0.01, np.nanmax(dens)
+    assert ke[t > period].max() <= ke[t <= period].max(), (ke[t <= period].max(), ke.max())
+
+
 def test_fast_dam_break_needs_no_hand_set_step_cap(comm: MPI.Comm) -> None:
     """cases/dam_break_fast.toml (4 x 4 particles per cell) runs with no time.dt_max: the
     SPH and particle CFL limits bind, and the run is stable (energy never grows). With the
