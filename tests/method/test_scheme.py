@@ -154,6 +154,16 @@ def test_fast_dam_break_needs_no_hand_set_step_cap(comm: MPI.Comm) -> None:
     assert np.all(e <= e[0] + 1e-9 * abs(e[0]))
 
 
+def _steps_to_end(sim: Simulation, t0: float) -> list[float]:
+    """The steps choose_dt takes from t0 (s) to time.end, the state held fixed."""
+    sim.loop.t = t0
+    steps = []
+    while sim.loop.t < sim.case.time.end:
+        steps.append(sim.choose_dt())
+        sim.loop.t += steps[-1]
+    return steps
+
+
 def test_the_last_steps_share_the_time_left_evenly(comm: MPI.Comm) -> None:
     """Under a CFL step the run ends on time.end without a sliver step: within END_STEPS
     (10) steps of the end the steps divide what is left evenly, so none is more than 10%
@@ -163,11 +173,7 @@ def test_the_last_steps_share_the_time_left_evenly(comm: MPI.Comm) -> None:
     case = load_case(ROOT / "cases/hydrostatic.toml", ["time.end=1.0"])
     sim = Simulation(case, comm)
     limit = sim.choose_dt()  # the state does not change here: neither does the limit
-    sim.loop.t = case.time.end - 12.05 * limit
-    steps = []
-    while sim.loop.t < case.time.end:
-        steps.append(sim.choose_dt())
-        sim.loop.t += steps[-1]
+    steps = _steps_to_end(sim, case.time.end - 12.05 * limit)
     sim.destroy()
     assert sim.loop.t == pytest.approx(case.time.end, abs=1e-15)
     assert len(steps) == 13, steps
@@ -175,11 +181,7 @@ def test_the_last_steps_share_the_time_left_evenly(comm: MPI.Comm) -> None:
     assert max(steps[3:]) - min(steps[3:]) < 1e-12 * limit, steps
     fixed = Simulation(load_case(ROOT / "cases/hydrostatic.toml",
                                  ["time.end=1.0", "time.dt=0.01"]), comm)
-    fixed.loop.t = 1.0 - 0.0305
-    steps = []
-    while fixed.loop.t < 1.0:
-        steps.append(fixed.choose_dt())
-        fixed.loop.t += steps[-1]
+    steps = _steps_to_end(fixed, 1.0 - 0.0305)
     fixed.destroy()
     assert steps[:3] == [0.01] * 3 and steps[3] == pytest.approx(5e-4), steps
 
